@@ -1,0 +1,62 @@
+//! Project tasks, the matklad way: `cargo xtask <task>` (alias in `.cargo/config.toml`).
+//!
+//! - `synth`: write a synthetic dataset (BRIEF §4) and its contact sheet;
+//! - `features`: corner repeatability and accuracy per variation;
+//! - `eval`: the main job — localization rates, errors and times on the synthetic wafer.
+
+mod draw;
+mod progress;
+mod synth;
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Result};
+use clap::{Parser, Subcommand};
+use waferloc_synth::SynthConfig;
+
+#[derive(Parser)]
+#[command(name = "xtask", about = "waferloc project tasks")]
+struct Cli {
+    #[command(subcommand)]
+    task: Task,
+}
+
+#[derive(Subcommand)]
+enum Task {
+    /// Write a synthetic dataset: map.png, eyes/NNNNNN.png, truth.jsonl, meta.json, contact-sheet.png.
+    Synth {
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// Dataset seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Number of eye-points.
+        #[arg(long, default_value_t = 1000)]
+        eyes: u64,
+        /// Map size in px, `W,H`.
+        #[arg(long, default_value = "4096,4096", value_parser = parse_size)]
+        map_size: (u32, u32),
+    },
+}
+
+fn parse_size(s: &str) -> Result<(u32, u32), String> {
+    let (w, h) = s.split_once(',').ok_or("expected W,H")?;
+    let w: u32 = w.trim().parse().map_err(|e| format!("width: {e}"))?;
+    let h: u32 = h.trim().parse().map_err(|e| format!("height: {e}"))?;
+    if w < 300 || h < 300 || w > 65536 || h > 65536 {
+        return Err(format!("map size {w}x{h} out of range (300..=65536 a side; an eye-point is 256 px)"));
+    }
+    Ok((w, h))
+}
+
+fn main() -> Result<()> {
+    match Cli::parse().task {
+        Task::Synth { out, seed, eyes, map_size } => {
+            if eyes == 0 {
+                bail!("--eyes must be at least 1");
+            }
+            synth::write_dataset(&out, SynthConfig { seed, map_size, ..SynthConfig::default() }, eyes)
+        }
+    }
+}
