@@ -5,7 +5,9 @@
 //! - `eval`: the main job — localization rates, errors and times on the synthetic wafer.
 
 mod draw;
+mod features;
 mod progress;
+mod report;
 mod synth;
 
 use std::path::PathBuf;
@@ -38,6 +40,18 @@ enum Task {
         #[arg(long, default_value = "4096,4096", value_parser = parse_size)]
         map_size: (u32, u32),
     },
+    /// Measure corner repeatability and accuracy per variation; writes the table into docs/BENCHMARKS.md.
+    Features {
+        /// Dataset seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Eye-points per variation.
+        #[arg(long, default_value_t = 300)]
+        eyes: u64,
+        /// Instead of the table, draw eye-point N with its corners into target/corners.png.
+        #[arg(long)]
+        picture: Option<u64>,
+    },
 }
 
 fn parse_size(s: &str) -> Result<(u32, u32), String> {
@@ -50,6 +64,11 @@ fn parse_size(s: &str) -> Result<(u32, u32), String> {
     Ok((w, h))
 }
 
+/// The workspace root (xtask lives one level below it).
+fn project_root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().map(PathBuf::from).unwrap_or_default()
+}
+
 fn main() -> Result<()> {
     match Cli::parse().task {
         Task::Synth { out, seed, eyes, map_size } => {
@@ -58,5 +77,9 @@ fn main() -> Result<()> {
             }
             synth::write_dataset(&out, SynthConfig { seed, map_size, ..SynthConfig::default() }, eyes)
         }
+        Task::Features { seed, eyes, picture: Some(index) } => {
+            features::picture(&project_root().join("target/corners.png"), seed, index, waferloc_synth::VariationConfig::clean())
+        }
+        Task::Features { seed, eyes, picture: None } => features::run(&project_root(), seed, eyes),
     }
 }

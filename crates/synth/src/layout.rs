@@ -341,7 +341,7 @@ fn generate_region(region: &Region, out: &mut Vec<Rect>) {
 /// Random Manhattan geometry: per layer, cells of a region-specific size, each holding a rectangle
 /// with some probability; now and then a wire spanning several cells.
 fn logic(b: &BBox, rng: &mut ChaCha8Rng, out: &mut Vec<Rect>) {
-    let cell = [8.0, 12.0, 16.0, 24.0, 32.0][rng.random_range(0..5)];
+    let cell = [12.0, 16.0, 24.0, 32.0, 48.0][rng.random_range(0..5)];
     let nx = ((b.x1 - b.x0) / cell).floor() as usize;
     let ny = ((b.y1 - b.y0) / cell).floor() as usize;
     if nx == 0 || ny == 0 {
@@ -360,7 +360,7 @@ fn logic(b: &BBox, rng: &mut ChaCha8Rng, out: &mut Vec<Rect>) {
                     // A wire over several cells.
                     let horizontal = rng.random::<bool>();
                     let len = rng.random_range(2..7usize);
-                    let width = snap(rng.random_range(0.25..0.5) * cell, 0.5).max(2.0);
+                    let width = snap(rng.random_range(0.25..0.5) * cell, 0.5).max(4.0);
                     let off = snap(rng.random_range(0.1..0.4) * cell, 0.5);
                     let mut k = 0;
                     while k < len {
@@ -379,8 +379,8 @@ fn logic(b: &BBox, rng: &mut ChaCha8Rng, out: &mut Vec<Rect>) {
                     }
                 } else {
                     used[j * nx + i] = true;
-                    let w = snap(rng.random_range(0.3..0.85) * cell, 0.5).max(2.0);
-                    let h = snap(rng.random_range(0.3..0.85) * cell, 0.5).max(2.0);
+                    let w = snap(rng.random_range(0.3..0.85) * cell, 0.5).max(4.0);
+                    let h = snap(rng.random_range(0.3..0.85) * cell, 0.5).max(4.0);
                     let x = ox + snap(rng.random_range(0.0..(cell - w).max(0.01)), 0.5);
                     let y = oy + snap(rng.random_range(0.0..(cell - h).max(0.01)), 0.5);
                     out.push(Rect::new(x, y, x + w, y + h, layer));
@@ -393,7 +393,7 @@ fn logic(b: &BBox, rng: &mut ChaCha8Rng, out: &mut Vec<Rect>) {
 /// Long parallel lines on the top layer, broken into segments, with a few crossing vias.
 fn routing(b: &BBox, rng: &mut ChaCha8Rng, out: &mut Vec<Rect>) {
     let horizontal = rng.random::<bool>();
-    let pitch = snap(rng.random_range(6.0..14.0), 0.5);
+    let pitch = snap(rng.random_range(9.0..18.0), 0.5);
     let width = snap(pitch * rng.random_range(0.4..0.6), 0.5);
     let (along0, along1, across0, across1) =
         if horizontal { (b.x0, b.x1, b.y0, b.y1) } else { (b.y0, b.y1, b.x0, b.x1) };
@@ -479,7 +479,7 @@ fn marks(b: &BBox, rng: &mut ChaCha8Rng, out: &mut Vec<Rect>) {
             }
             _ => {
                 // A label: a row of 5x7 glyphs with random dots.
-                let dot = snap(rng.random_range(2.0..3.5), 0.5);
+                let dot = snap(rng.random_range(3.0..4.5), 0.5);
                 let chars = rng.random_range(3..8);
                 for c in 0..chars {
                     let gx = cx - 30.0 + c as f64 * 6.0 * dot;
@@ -523,12 +523,12 @@ fn merge_touching_glyph_dots(out: &mut Vec<Rect>) {
 
 /// A purely periodic array: one random motif per cell, tiled exactly.
 fn array(b: &BBox, rng: &mut ChaCha8Rng, out: &mut Vec<Rect>) {
-    let px = snap(rng.random_range(10.0..24.0), 0.5);
-    let py = snap(rng.random_range(10.0..24.0), 0.5);
+    let px = snap(rng.random_range(12.0..28.0), 0.5);
+    let py = snap(rng.random_range(12.0..28.0), 0.5);
     let mut motif = Vec::new();
     for _ in 0..rng.random_range(2..5) {
-        let w = snap(rng.random_range(0.2..0.6) * px, 0.5).max(2.0);
-        let h = snap(rng.random_range(0.2..0.6) * py, 0.5).max(2.0);
+        let w = snap(rng.random_range(0.25..0.6) * px, 0.5).max(4.0);
+        let h = snap(rng.random_range(0.25..0.6) * py, 0.5).max(4.0);
         let x = snap(rng.random_range(0.0..(px - w).max(0.01)), 0.5);
         let y = snap(rng.random_range(0.0..(py - h).max(0.01)), 0.5);
         motif.push(Rect::new(x, y, x + w, y + h, rng.random_range(0..LAYERS as u8)));

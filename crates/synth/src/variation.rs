@@ -87,11 +87,11 @@ pub struct VariationConfig {
     pub noise_sigma: [f64; 2],
     /// Largest obliterated fraction of the field. Default 0.25.
     pub obliteration_max_fraction: f64,
-    /// Largest line-width bias, px per side. Default 0.5.
+    /// Largest line-width bias, px per side. Default 0.3.
     pub bias_px: f64,
-    /// Largest corner-rounding radius, px. Default 1.5.
+    /// Largest corner-rounding radius, px. Default 1.0.
     pub rounding_px: f64,
-    /// Largest misregistration of a layer, px. Default 0.4.
+    /// Largest misregistration of a layer, px. Default 0.3.
     pub misregistration_px: f64,
     /// Probability that one layer's contrast changes (half of those: vanishes). Default 0.25.
     pub layer_change_probability: f64,
@@ -112,9 +112,9 @@ impl VariationConfig {
             blur_sigma_px: [0.0, 1.5],
             noise_sigma: [0.005, 0.03],
             obliteration_max_fraction: 0.25,
-            bias_px: 0.5,
-            rounding_px: 1.5,
-            misregistration_px: 0.4,
+            bias_px: 0.3,
+            rounding_px: 1.0,
+            misregistration_px: 0.3,
             layer_change_probability: 0.25,
             illumination: 0.08,
             base_noise_sigma: 0.004,

@@ -1,0 +1,288 @@
+//! The corner detector: a contrast-normalised Shi–Tomasi response, non-maximum suppression, a
+//! spread-keeping cap, and Förstner sub-pixel refinement.
+
+use serde::{Deserialize, Serialize};
+
+use crate::image::{box_mean, gaussian_kernel, separable_blur, GrayImage};
+use crate::FeatureError;
+
+/// A corner feature. Plain data.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Corner {
+    /// Sub-pixel x, px (pixel centres at integers).
+    pub x: f32,
+    /// Sub-pixel y, px.
+    pub y: f32,
+    /// Contrast-normalised corner strength (unitless; unchanged by scaling the grey levels).
+    pub strength: f32,
+    /// Dominant edge direction modulo 90°, radians in `[-π/4, π/4)`: for Manhattan geometry the
+    /// direction of the layout grid, which rotates with the image and ignores polarity.
+    pub orientation: f32,
+}
+
+/// Detector parameters. Lengths in px of the image being read.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DetectorConfig {
+    /// σ of the pre-smoothing before differentiation. Default 0.7.
+    pub derivative_sigma_px: f32,
+    /// σ of the structure-tensor window. Default 1.0.
+    pub integration_sigma_px: f32,
+    /// Radius of the box over which the local gradient energy normalises the response. Default 8.
+    pub normalization_radius_px: u32,
+    /// Noise floor added to the normaliser, as a multiple of the image's own low-percentile
+    /// gradient energy. Default 30.
+    pub noise_floor_factor: f32,
+    /// Least normalised response a corner must have. Default 0.12.
+    pub min_strength: f32,
+    /// Radius of non-maximum suppression. Default 2.
+    pub nms_radius_px: u32,
+    /// Side of the square cells that share the cap. Default 64.
+    pub cell_px: u32,
+    /// At most this many corners per cell, strongest first. Default 16.
+    pub max_per_cell: usize,
+    /// Corners closer than this to the border are dropped. Default 4.
+    pub border_px: u32,
+    /// Refine positions to sub-pixel accuracy (Förstner). Default true.
+    pub subpixel: bool,
+}
+
+impl Default for DetectorConfig {
+    fn default() -> Self {
+        Self {
+            derivative_sigma_px: 0.7,
+            integration_sigma_px: 1.0,
+            normalization_radius_px: 8,
+            noise_floor_factor: 30.0,
+            min_strength: 0.12,
+            nms_radius_px: 2,
+            cell_px: 64,
+            max_per_cell: 16,
+            border_px: 4,
+            subpixel: true,
+        }
+    }
+}
+
+impl DetectorConfig {
+    /// Checks that every value is finite and in range.
+    pub fn validate(&self) -> Result<(), FeatureError> {
+        let positive = |name: &'static str, v: f32| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(FeatureError::InvalidConfig { field: name, value: v as f64 })
+            }
+        };
+        positive("derivative_sigma_px", self.derivative_sigma_px)?;
+        positive("integration_sigma_px", self.integration_sigma_px)?;
+        positive("min_strength", self.min_strength)?;
+        if !(self.noise_floor_factor.is_finite() && self.noise_floor_factor >= 0.0) {
+            return Err(FeatureError::InvalidConfig { field: "noise_floor_factor", value: self.noise_floor_factor as f64 });
+        }
+        if self.cell_px == 0 {
+            return Err(FeatureError::InvalidConfig { field: "cell_px", value: 0.0 });
+        }
+        if self.derivative_sigma_px > 20.0 || self.integration_sigma_px > 20.0 {
+            return Err(FeatureError::InvalidConfig { field: "sigma", value: self.integration_sigma_px as f64 });
+        }
+        Ok(())
+    }
+}
+
+/// The per-pixel fields the detector computes: smoothed gradients and the normalised response.
+struct Fields {
+    w: usize,
+    h: usize,
+    gx: Vec<f32>,
+    gy: Vec<f32>,
+    response: Vec<f32>,
+}
+
+fn fields(img: &GrayImage, cfg: &DetectorConfig) -> Fields {
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let smooth = separable_blur(img.pixels(), w, h, &gaussian_kernel(cfg.derivative_sigma_px));
+    let mut gx = vec![0f32; w * h];
+    let mut gy = vec![0f32; w * h];
+    for y in 0..h {
+        let (ym, yp) = (y.saturating_sub(1), (y + 1).min(h - 1));
+        for x in 0..w {
+            let (xm, xp) = (x.saturating_sub(1), (x + 1).min(w - 1));
+            gx[y * w + x] = (smooth[y * w + xp] - smooth[y * w + xm]) * 0.5;
+            gy[y * w + x] = (smooth[yp * w + x] - smooth[ym * w + x]) * 0.5;
+        }
+    }
+    let kernel = gaussian_kernel(cfg.integration_sigma_px);
+    let sxx = separable_blur(&gx.iter().map(|g| g * g).collect::<Vec<_>>(), w, h, &kernel);
+    let syy = separable_blur(&gy.iter().map(|g| g * g).collect::<Vec<_>>(), w, h, &kernel);
+    let sxy = separable_blur(&gx.iter().zip(&gy).map(|(a, b)| a * b).collect::<Vec<_>>(), w, h, &kernel);
+    let trace: Vec<f32> = sxx.iter().zip(&syy).map(|(a, b)| a + b).collect();
+    // The noise floor: a low percentile of the gradient energy is what flat areas show.
+    let floor = {
+        let mut sample: Vec<f32> = trace.iter().step_by(7).copied().collect();
+        let k = sample.len() / 5;
+        let v = if sample.is_empty() { 0.0 } else { *sample.select_nth_unstable_by(k, f32::total_cmp).1 };
+        cfg.noise_floor_factor * v + 1e-12
+    };
+    let local = box_mean(&trace, w, h, cfg.normalization_radius_px as usize);
+    let response = (0..w * h)
+        .map(|i| {
+            let (a, b, c) = (sxx[i], syy[i], sxy[i]);
+            let lmin = 0.5 * (a + b - ((a - b) * (a - b) + 4.0 * c * c).sqrt());
+            lmin / (local[i] + floor)
+        })
+        .collect();
+    Fields { w, h, gx, gy, response }
+}
+
+/// Detects corners in `img`.
+///
+/// The response is the smaller eigenvalue of the structure tensor (Shi–Tomasi) divided by the
+/// mean gradient energy of the neighbourhood plus a noise floor: polarity-free by construction and
+/// unchanged when the grey levels are scaled, so a relative threshold serves every contrast. Local
+/// maxima above `min_strength` are kept, at most `max_per_cell` per cell (strongest first, so the
+/// corners stay spread over the field), and refined to sub-pixel accuracy by Förstner's
+/// least-squares intersection of the edge lines in the window.
+///
+/// # Runtime
+/// O(w·h) with a constant set by the kernel sizes: about a millisecond for 256 × 256.
+///
+/// ```
+/// use waferloc_features::{detect_corners, DetectorConfig, GrayImage};
+/// // A bright square on a dark field has four corners.
+/// let px: Vec<f32> = (0..64 * 64).map(|i| {
+///     let (x, y) = (i % 64, i / 64);
+///     if (20..44).contains(&x) && (20..44).contains(&y) { 200.0 } else { 30.0 }
+/// }).collect();
+/// let img = GrayImage::new(64, 64, px).unwrap();
+/// let corners = detect_corners(&img, &DetectorConfig::default()).unwrap();
+/// assert_eq!(corners.len(), 4);
+/// ```
+pub fn detect_corners(img: &GrayImage, cfg: &DetectorConfig) -> Result<Vec<Corner>, FeatureError> {
+    cfg.validate()?;
+    let min_side = 2 * cfg.border_px + 3;
+    if img.width() < min_side || img.height() < min_side {
+        return Ok(Vec::new());
+    }
+    let f = fields(img, cfg);
+    let (w, h) = (f.w, f.h);
+    let r = cfg.nms_radius_px as isize;
+    let b = cfg.border_px as usize;
+    let mut peaks: Vec<(usize, usize, f32)> = Vec::new();
+    for y in b..h - b {
+        for x in b..w - b {
+            let v = f.response[y * w + x];
+            if v < cfg.min_strength {
+                continue;
+            }
+            let mut is_max = true;
+            'nms: for dy in -r..=r {
+                let yy = y as isize + dy;
+                if yy < 0 || yy >= h as isize {
+                    continue;
+                }
+                for dx in -r..=r {
+                    let xx = x as isize + dx;
+                    if (dx == 0 && dy == 0) || xx < 0 || xx >= w as isize {
+                        continue;
+                    }
+                    let u = f.response[yy as usize * w + xx as usize];
+                    // Ties go to the first in raster order, so a plateau yields one peak.
+                    if u > v || (u == v && (dy < 0 || (dy == 0 && dx < 0))) {
+                        is_max = false;
+                        break 'nms;
+                    }
+                }
+            }
+            if is_max {
+                peaks.push((x, y, v));
+            }
+        }
+    }
+    let capped = cap_per_cell(peaks, w, h, cfg);
+    Ok(capped.into_iter().map(|(x, y, s)| refine(&f, x, y, s, cfg)).collect())
+}
+
+/// Keeps at most `max_per_cell` strongest peaks in each cell of the grid.
+fn cap_per_cell(mut peaks: Vec<(usize, usize, f32)>, w: usize, h: usize, cfg: &DetectorConfig) -> Vec<(usize, usize, f32)> {
+    let c = cfg.cell_px as usize;
+    let (nx, ny) = (w.div_ceil(c), h.div_ceil(c));
+    let mut count = vec![0usize; nx * ny];
+    peaks.sort_by(|a, b| b.2.total_cmp(&a.2).then(a.1.cmp(&b.1)).then(a.0.cmp(&b.0)));
+    peaks.retain(|&(x, y, _)| {
+        let k = (y / c) * nx + x / c;
+        count[k] += 1;
+        count[k] <= cfg.max_per_cell
+    });
+    peaks
+}
+
+/// Förstner refinement: the point nearest, in the least-squares sense, to every edge line through
+/// the window (each pixel's line is normal to its gradient), weighted by gradient energy and a
+/// Gaussian window; and the orientation from the quadrupled gradient angle over the same window.
+fn refine(f: &Fields, x: usize, y: usize, strength: f32, cfg: &DetectorConfig) -> Corner {
+    let w = f.w;
+    let rad = (2.0 * cfg.integration_sigma_px).ceil() as isize + 1;
+    let s2 = 2.0 * (cfg.integration_sigma_px * 1.5).powi(2);
+    let (mut cx, mut cy) = (x as f32, y as f32);
+    let mut orient = (0f32, 0f32);
+    let passes = if cfg.subpixel { 2 } else { 1 };
+    for pass in 0..passes {
+        let (ix, iy) = (cx.round() as isize, cy.round() as isize);
+        let (mut a, mut b, mut c, mut bx, mut by) = (0f64, 0f64, 0f64, 0f64, 0f64);
+        orient = (0.0, 0.0);
+        for dy in -rad..=rad {
+            let yy = iy + dy;
+            if yy < 0 || yy >= f.h as isize {
+                continue;
+            }
+            for dx in -rad..=rad {
+                let xx = ix + dx;
+                if xx < 0 || xx >= w as isize {
+                    continue;
+                }
+                let (px, py) = (xx as f32, yy as f32);
+                let d2 = (px - cx).powi(2) + (py - cy).powi(2);
+                let wt = (-d2 / s2).exp();
+                let (gx, gy) = (f.gx[yy as usize * w + xx as usize], f.gy[yy as usize * w + xx as usize]);
+                let (gxx, gyy, gxy) = ((gx * gx * wt) as f64, (gy * gy * wt) as f64, (gx * gy * wt) as f64);
+                a += gxx;
+                b += gxy;
+                c += gyy;
+                bx += gxx * px as f64 + gxy * py as f64;
+                by += gxy * px as f64 + gyy * py as f64;
+                // e^{4iφ} weighted by |g|²: angle 4φ, magnitude |g|².
+                let (re2, im2) = (gx * gx - gy * gy, 2.0 * gx * gy);
+                let n = (gx * gx + gy * gy).max(1e-20);
+                orient.0 += wt * (re2 * re2 - im2 * im2) / n;
+                orient.1 += wt * (2.0 * re2 * im2) / n;
+            }
+        }
+        if pass == passes - 1 && !cfg.subpixel {
+            break;
+        }
+        let det = a * c - b * b;
+        let tr = a + c;
+        if det <= 1e-3 * tr * tr || tr <= 0.0 {
+            break;
+        }
+        let nx = ((c * bx - b * by) / det) as f32;
+        let ny = ((a * by - b * bx) / det) as f32;
+        if (nx - x as f32).abs() > 1.5 || (ny - y as f32).abs() > 1.5 {
+            break;
+        }
+        cx = nx;
+        cy = ny;
+    }
+    let orientation = orient.1.atan2(orient.0) / 4.0;
+    Corner { x: cx, y: cy, strength, orientation: wrap_quarter(orientation) }
+}
+
+/// Wraps an angle into `[-π/4, π/4)`.
+pub fn wrap_quarter(a: f32) -> f32 {
+    let q = std::f32::consts::FRAC_PI_2;
+    let mut v = (a + q / 2.0).rem_euclid(q) - q / 2.0;
+    if v >= q / 2.0 {
+        v -= q;
+    }
+    v
+}
