@@ -1,1 +1,48 @@
-//! placeholder
+//! Similarity-invariant geometric hashing of corner features with Bayesian rehashing
+//! (BRIEF §2.2–2.4; the paper's §2 and §3.2).
+//!
+//! Offline, [`HashIndex::build`] takes a map's corners (map px) and stores, for every basis — an
+//! unordered pair of corners whose separation is a useful fraction of the field — every other
+//! corner of its neighbourhood under a quantised invariant key ([`key`]): the point's basis-frame
+//! coordinates, remapped so that equal bins hold equal voting regions, and the basis's
+//! orientation key. Online, [`HashIndex::vote`] takes one eye-point basis and counts, per stored
+//! basis, the eye corners that fall in its bins; [`select_bases`] chooses the eye bases.
+//!
+//! Invariants:
+//! - Keys are unchanged by any rotation, scale, translation and contrast polarity of the image
+//!   (property-tested in [`key`]).
+//! - Bases are numbered in Z order of their midpoints and every bin is sorted by basis id, so a
+//!   map region is a few id runs per bin ([`HashIndex::region_filter`], on top of
+//!   `waferloc-quadtree`): a regional vote visits only that region's entries.
+//! - The table grows linearly with the map's features: bases per feature and neighbours per basis
+//!   are bounded by the basis-length band and the neighbourhood radius.
+//! - No I/O, no randomness; verification lives elsewhere (this crate hands out basis ids and
+//!   points, not poses).
+
+pub mod key;
+
+mod index;
+mod select;
+
+pub use index::{Basis, HashIndex, IndexConfig, MemoryAccount, Vote, VoteConfig, VoteStats};
+pub use key::Binning;
+pub use select::select_bases;
+
+/// What can go wrong building an index.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum HashError {
+    /// A configuration value is out of range.
+    #[error("index setting {field} = {value} is out of range")]
+    InvalidConfig {
+        /// The field.
+        field: &'static str,
+        /// Its value.
+        value: f64,
+    },
+    /// A feature has a NaN or infinite coordinate.
+    #[error("a map feature has a NaN or infinite coordinate")]
+    NonFiniteFeature,
+    /// The map has more features (or entries) than 32-bit ids can number.
+    #[error("the map has too many features ({0}) for 32-bit entry ids")]
+    TooManyFeatures(usize),
+}

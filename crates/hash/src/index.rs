@@ -1,0 +1,493 @@
+//! The hash table: every (basis, neighbour) of the map under its key, and voting.
+
+use serde::{Deserialize, Serialize};
+use waferloc_features::Corner;
+use waferloc_quadtree::{Region, ZGrid};
+
+use crate::key::{orientation_key, voting_sigma, wrap_quarter, BasisFrame, Binning, KeySpace};
+use crate::HashError;
+
+/// Index parameters. Lengths in map px unless named otherwise.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct IndexConfig {
+    /// Shortest basis stored. Default 40.
+    pub basis_min_px: f64,
+    /// Longest basis stored. Default 80.
+    pub basis_max_px: f64,
+    /// The eye-point scales the index must serve (map px per eye px). Default 0.8–1.25.
+    pub scale_range: [f64; 2],
+    /// Neighbourhood hashed per basis: points within this many basis lengths of its midpoint.
+    /// Default 1.0.
+    pub neighbourhood: f64,
+    /// Bases whose orientation key lies within this of 0 (axis-aligned pairs, very common in
+    /// Manhattan layouts) are not stored, degrees. Default 3.
+    pub axis_exclusion_deg: f64,
+    /// Binning of basis-frame coordinates. Default rehashed.
+    pub binning: Binning,
+    /// Bins along ρ (or u). Default 14.
+    pub bins_a: u32,
+    /// Bins along θ (or v). Default 128.
+    pub bins_b: u32,
+    /// Bins of the orientation key over 90°. Default 60.
+    pub bins_phi: u32,
+    /// Cell of the quadtree that orders the entries of each bin, px. Default 64.
+    pub quadtree_cell_px: f64,
+}
+
+impl Default for IndexConfig {
+    fn default() -> Self {
+        Self {
+            basis_min_px: 40.0,
+            basis_max_px: 80.0,
+            scale_range: [0.8, 1.25],
+            neighbourhood: 1.0,
+            axis_exclusion_deg: 3.0,
+            binning: Binning::Rehashed,
+            bins_a: 14,
+            bins_b: 128,
+            bins_phi: 60,
+            quadtree_cell_px: 64.0,
+        }
+    }
+}
+
+impl IndexConfig {
+    /// Checks ranges; errors name the field.
+    pub fn validate(&self) -> Result<(), HashError> {
+        let bad = |field: &'static str, value: f64| Err(HashError::InvalidConfig { field, value });
+        if !(self.basis_min_px.is_finite() && self.basis_min_px > 1.0) {
+            return bad("basis_min_px", self.basis_min_px);
+        }
+        if !(self.basis_max_px.is_finite() && self.basis_max_px > self.basis_min_px) {
+            return bad("basis_max_px", self.basis_max_px);
+        }
+        let [s0, s1] = self.scale_range;
+        if !(s0.is_finite() && s1.is_finite() && s0 > 0.0 && s1 >= s0) {
+            return bad("scale_range", s0);
+        }
+        if self.eye_basis_range().is_none() {
+            return bad("scale_range", s1);
+        }
+        if !(self.neighbourhood.is_finite() && self.neighbourhood > 0.1 && self.neighbourhood <= 4.0) {
+            return bad("neighbourhood", self.neighbourhood);
+        }
+        if !(self.axis_exclusion_deg.is_finite() && (0.0..40.0).contains(&self.axis_exclusion_deg)) {
+            return bad("axis_exclusion_deg", self.axis_exclusion_deg);
+        }
+        for (f, v) in [("bins_a", self.bins_a), ("bins_b", self.bins_b), ("bins_phi", self.bins_phi)] {
+            if v == 0 || v > 4096 {
+                return bad(f, v as f64);
+            }
+        }
+        if (self.bins_a as u64 * self.bins_b as u64 * self.bins_phi as u64) > (1 << 28) {
+            return bad("bins_a", self.bins_a as f64);
+        }
+        if !(self.quadtree_cell_px.is_finite() && self.quadtree_cell_px >= 1.0) {
+            return bad("quadtree_cell_px", self.quadtree_cell_px);
+        }
+        Ok(())
+    }
+
+    /// The eye-point basis lengths, eye px, that map into the stored range at every scale of
+    /// `scale_range`; `None` when the range is too narrow for the scales.
+    pub fn eye_basis_range(&self) -> Option<[f64; 2]> {
+        let lo = self.basis_min_px / self.scale_range[0];
+        let hi = self.basis_max_px / self.scale_range[1];
+        (hi > lo).then_some([lo, hi])
+    }
+
+    /// The key space.
+    pub fn key_space(&self) -> KeySpace {
+        KeySpace {
+            binning: self.binning,
+            radius: self.neighbourhood,
+            bins_a: self.bins_a,
+            bins_b: self.bins_b,
+            bins_phi: self.bins_phi,
+        }
+    }
+}
+
+/// A stored basis: two map features, `p1 < p2`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Basis {
+    /// First map feature.
+    pub p1: u32,
+    /// Second map feature.
+    pub p2: u32,
+}
+
+/// The geometric-hash index of a map.
+///
+/// Bases are numbered in the Z order of their midpoints, and each bin's entries (basis ids) are
+/// sorted, so that the entries of any map region form a few contiguous runs in every bin: the
+/// linear quadtree of the paper's §3.1, at no cost in memory.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct HashIndex {
+    config: IndexConfig,
+    keys: KeySpace,
+    grid: ZGrid,
+    points: Vec<[f32; 2]>,
+    orientations: Vec<f32>,
+    bases: Vec<Basis>,
+    basis_zkey: Vec<u32>,
+    bin_start: Vec<u32>,
+    entries: Vec<u32>,
+}
+
+/// A vote count for one stored basis.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Vote {
+    /// The basis id.
+    pub basis: u32,
+    /// Votes.
+    pub votes: u32,
+}
+
+/// Counters of the work a vote did.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct VoteStats {
+    /// Bins looked up.
+    pub bins: u64,
+    /// Entries read.
+    pub entries: u64,
+}
+
+/// Voting parameters.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct VoteConfig {
+    /// Feature position σ assumed for the voting regions, px. Default 0.35.
+    pub feature_sigma_px: f64,
+    /// Voting-region radius in standard deviations. Default 2.5.
+    pub voting_k: f64,
+    /// Orientation-key tolerance, degrees. Default 2.0.
+    pub orientation_tolerance_deg: f64,
+    /// Fewest votes for a candidate. Default 4.
+    pub min_votes: u32,
+    /// Candidates returned per basis, most votes first. Default 4.
+    pub max_candidates: usize,
+}
+
+impl Default for VoteConfig {
+    fn default() -> Self {
+        Self { feature_sigma_px: 0.35, voting_k: 2.5, orientation_tolerance_deg: 2.0, min_votes: 4, max_candidates: 4 }
+    }
+}
+
+/// Spatial buckets over points for neighbour searches while building and selecting.
+pub(crate) struct Buckets {
+    cell: f64,
+    nx: usize,
+    ny: usize,
+    start: Vec<u32>,
+    items: Vec<u32>,
+}
+
+impl Buckets {
+    pub(crate) fn new(points: &[[f32; 2]], cell: f64) -> Self {
+        let (mut mx, mut my) = (1.0f64, 1.0f64);
+        for p in points {
+            mx = mx.max(p[0] as f64);
+            my = my.max(p[1] as f64);
+        }
+        let nx = (mx / cell).floor() as usize + 1;
+        let ny = (my / cell).floor() as usize + 1;
+        let idx = |p: &[f32; 2]| {
+            let i = ((p[0].max(0.0) as f64 / cell) as usize).min(nx - 1);
+            let j = ((p[1].max(0.0) as f64 / cell) as usize).min(ny - 1);
+            j * nx + i
+        };
+        let mut start = vec![0u32; nx * ny + 1];
+        for p in points {
+            start[idx(p) + 1] += 1;
+        }
+        for k in 0..nx * ny {
+            start[k + 1] += start[k];
+        }
+        let mut fill = start.clone();
+        let mut items = vec![0u32; points.len()];
+        for (n, p) in points.iter().enumerate() {
+            let k = idx(p);
+            items[fill[k] as usize] = n as u32;
+            fill[k] += 1;
+        }
+        Self { cell, nx, ny, start, items }
+    }
+
+    /// Calls `f` with every point index whose bucket meets the disc of radius `r` about `c`.
+    pub(crate) fn near(&self, c: [f64; 2], r: f64, mut f: impl FnMut(u32)) {
+        let i0 = ((c[0] - r) / self.cell).floor().max(0.0) as usize;
+        let j0 = ((c[1] - r) / self.cell).floor().max(0.0) as usize;
+        let i1 = (((c[0] + r) / self.cell).floor().max(0.0) as usize).min(self.nx - 1);
+        let j1 = (((c[1] + r) / self.cell).floor().max(0.0) as usize).min(self.ny - 1);
+        for j in j0..=j1 {
+            for i in i0..=i1 {
+                let k = j * self.nx + i;
+                for &n in &self.items[self.start[k] as usize..self.start[k + 1] as usize] {
+                    f(n);
+                }
+            }
+        }
+    }
+}
+
+fn p64(p: [f32; 2]) -> [f64; 2] {
+    [p[0] as f64, p[1] as f64]
+}
+
+impl HashIndex {
+    /// Builds the index of a map's features (map px) over a `width × height` map.
+    ///
+    /// Every unordered pair of features whose distance lies in `[basis_min_px, basis_max_px]`
+    /// and whose orientation key is not axis-aligned is a basis; every other feature within
+    /// `neighbourhood` basis lengths of its midpoint is stored under its key.
+    ///
+    /// # Runtime
+    /// O(F·b·n) time and O(F·b·n) memory of 4 bytes per entry, for F features with b bases each
+    /// and n neighbours per basis (both set by the density of features, not the map's size).
+    pub fn build(features: &[Corner], width: f64, height: f64, config: IndexConfig) -> Result<Self, HashError> {
+        config.validate()?;
+        if features.len() >= u32::MAX as usize / 2 {
+            return Err(HashError::TooManyFeatures(features.len()));
+        }
+        if features.iter().any(|c| !(c.x.is_finite() && c.y.is_finite() && c.orientation.is_finite())) {
+            return Err(HashError::NonFiniteFeature);
+        }
+        let keys = config.key_space();
+        let grid = ZGrid::new(width, height, config.quadtree_cell_px);
+        let points: Vec<[f32; 2]> = features.iter().map(|c| [c.x, c.y]).collect();
+        let orientations: Vec<f32> = features.iter().map(|c| c.orientation).collect();
+        let buckets = Buckets::new(&points, config.basis_max_px);
+        let (lo2, hi2) = (config.basis_min_px.powi(2), config.basis_max_px.powi(2));
+        let excl = config.axis_exclusion_deg.to_radians();
+        // The bases, numbered in Z order of their midpoints.
+        let mut bases: Vec<(u32, Basis)> = Vec::new();
+        for (i, p) in points.iter().enumerate() {
+            buckets.near(p64(*p), config.basis_max_px, |j| {
+                if j as usize <= i {
+                    return;
+                }
+                let q = points[j as usize];
+                let d2 = ((q[0] - p[0]) as f64).powi(2) + ((q[1] - p[1]) as f64).powi(2);
+                if d2 < lo2 || d2 > hi2 {
+                    return;
+                }
+                let Some(f) = BasisFrame::new(p64(*p), p64(q)) else { return };
+                let phi = orientation_key(orientations[i] as f64, orientations[j as usize] as f64, f.angle);
+                if phi.abs() < excl {
+                    return;
+                }
+                bases.push((grid.key(f.midpoint()), Basis { p1: i as u32, p2: j }));
+            });
+        }
+        bases.sort_unstable_by_key(|b| (b.0, b.1.p1, b.1.p2));
+        if bases.len() >= u32::MAX as usize {
+            return Err(HashError::TooManyFeatures(features.len()));
+        }
+        let basis_zkey: Vec<u32> = bases.iter().map(|b| b.0).collect();
+        let bases: Vec<Basis> = bases.into_iter().map(|b| b.1).collect();
+        // Two passes: count per bin, then fill in basis order (so each bin is sorted by id).
+        let mut bin_start = vec![0u32; keys.len() + 1];
+        let visit = |f: &mut dyn FnMut(u32, u32)| {
+            for (id, b) in bases.iter().enumerate() {
+                let (p1, p2) = (p64(points[b.p1 as usize]), p64(points[b.p2 as usize]));
+                let Some(frame) = BasisFrame::new(p1, p2) else { continue };
+                let phi = orientation_key(orientations[b.p1 as usize] as f64, orientations[b.p2 as usize] as f64, frame.angle);
+                let r = config.neighbourhood * frame.length;
+                buckets.near(frame.midpoint(), r, |k| {
+                    if k == b.p1 || k == b.p2 {
+                        return;
+                    }
+                    if let Some(bin) = keys.bin(frame.coords(p64(points[k as usize])), phi) {
+                        f(bin, id as u32);
+                    }
+                });
+            }
+        };
+        let mut total: u64 = 0;
+        visit(&mut |bin, _| {
+            bin_start[bin as usize + 1] += 1;
+            total += 1;
+        });
+        if total >= u32::MAX as u64 {
+            return Err(HashError::TooManyFeatures(features.len()));
+        }
+        for k in 0..keys.len() {
+            bin_start[k + 1] += bin_start[k];
+        }
+        let mut fill = bin_start.clone();
+        let mut entries = vec![0u32; total as usize];
+        visit(&mut |bin, id| {
+            entries[fill[bin as usize] as usize] = id;
+            fill[bin as usize] += 1;
+        });
+        Ok(Self { config, keys, grid, points, orientations, bases, basis_zkey, bin_start, entries })
+    }
+
+    /// The configuration it was built with.
+    pub fn config(&self) -> &IndexConfig {
+        &self.config
+    }
+
+    /// Map features indexed, map px.
+    pub fn points(&self) -> &[[f32; 2]] {
+        &self.points
+    }
+
+    /// Number of stored bases.
+    pub fn basis_count(&self) -> usize {
+        self.bases.len()
+    }
+
+    /// Number of entries.
+    pub fn entry_count(&self) -> usize {
+        self.entries.len()
+    }
+
+    /// Number of bins.
+    pub fn bin_count(&self) -> usize {
+        self.keys.len()
+    }
+
+    /// The map positions of basis `id`'s two points; `None` for an unknown id.
+    pub fn basis_points(&self, id: u32) -> Option<([f64; 2], [f64; 2])> {
+        let b = self.bases.get(id as usize)?;
+        Some((p64(self.points[b.p1 as usize]), p64(self.points[b.p2 as usize])))
+    }
+
+    /// Bytes held, by part: `(entries, bases, points, bins)`.
+    pub fn memory_bytes(&self) -> MemoryAccount {
+        MemoryAccount {
+            entries: self.entries.len() * 4,
+            bases: self.bases.len() * (8 + 4),
+            points: self.points.len() * (8 + 4),
+            bins: self.bin_start.len() * 4,
+        }
+    }
+
+    /// The basis-id runs of the bases whose midpoints lie in `region` (map px), as half-open
+    /// ranges: the quadtree's answer, computed once per query.
+    pub fn region_filter(&self, region: &Region) -> Vec<std::ops::Range<u32>> {
+        self.grid
+            .ranges(region)
+            .index_ranges(&self.basis_zkey)
+            .map(|r| r.start as u32..r.end as u32)
+            .collect()
+    }
+
+    /// Votes with one eye-point basis `(e1, e2)` (indices into `eye`, eye px) for the stored
+    /// bases; `filter` restricts the vote to bases from [`HashIndex::region_filter`].
+    /// Appends to `out` the best candidates, most votes first.
+    ///
+    /// # Runtime
+    /// O(n·(bins per voting region)·(entries per bin)) for the n eye points in the basis's
+    /// neighbourhood; entries per bin stay small because the key includes the orientation.
+    pub fn vote(
+        &self,
+        eye: &[Corner],
+        (e1, e2): (usize, usize),
+        filter: Option<&[std::ops::Range<u32>]>,
+        cfg: &VoteConfig,
+        stats: &mut VoteStats,
+        out: &mut Vec<Vote>,
+    ) {
+        let (Some(c1), Some(c2)) = (eye.get(e1), eye.get(e2)) else { return };
+        let (p1, p2) = ([c1.x as f64, c1.y as f64], [c2.x as f64, c2.y as f64]);
+        let Some(frame) = BasisFrame::new(p1, p2) else { return };
+        let phi = orientation_key(c1.orientation as f64, c2.orientation as f64, frame.angle);
+        let dphi = cfg.orientation_tolerance_deg.to_radians();
+        let reach = self.config.neighbourhood * frame.length;
+        let mid = frame.midpoint();
+        let mut ids: Vec<u32> = Vec::with_capacity(1024);
+        for (k, q) in eye.iter().enumerate() {
+            if k == e1 || k == e2 {
+                continue;
+            }
+            let qp = [q.x as f64, q.y as f64];
+            if (qp[0] - mid[0]).hypot(qp[1] - mid[1]) > reach * 1.02 {
+                continue;
+            }
+            let w = frame.coords(qp);
+            let r = cfg.voting_k * voting_sigma(w, cfg.feature_sigma_px, frame.length);
+            let start = ids.len();
+            stats.bins += self.keys.for_each_bin_near(w, r, phi, dphi, |bin| {
+                let run = &self.entries[self.bin_start[bin as usize] as usize..self.bin_start[bin as usize + 1] as usize];
+                match filter {
+                    None => ids.extend_from_slice(run),
+                    Some(ranges) => {
+                        for r in ranges {
+                            let a = run.partition_point(|&id| id < r.start);
+                            let b = run.partition_point(|&id| id < r.end);
+                            ids.extend_from_slice(&run[a..b]);
+                        }
+                    }
+                }
+            }) as u64;
+            // One vote per eye point per basis, however many of its bins the basis fills.
+            let mine = &mut ids[start..];
+            stats.entries += mine.len() as u64;
+            mine.sort_unstable();
+            let mut last = u32::MAX;
+            let mut w = start;
+            for i in start..ids.len() {
+                if ids[i] != last {
+                    last = ids[i];
+                    ids[w] = last;
+                    w += 1;
+                }
+            }
+            ids.truncate(w);
+        }
+        ids.sort_unstable();
+        let mut best: Vec<Vote> = Vec::new();
+        let mut i = 0;
+        while i < ids.len() {
+            let mut j = i;
+            while j < ids.len() && ids[j] == ids[i] {
+                j += 1;
+            }
+            let votes = (j - i) as u32;
+            if votes >= cfg.min_votes {
+                best.push(Vote { basis: ids[i], votes });
+            }
+            i = j;
+        }
+        best.sort_by(|a, b| b.votes.cmp(&a.votes).then(a.basis.cmp(&b.basis)));
+        best.truncate(cfg.max_candidates);
+        out.extend(best);
+    }
+
+    /// Whether the orientation key of the eye basis is far enough from axis-aligned that its map
+    /// basis is stored (with a margin for the tolerance).
+    pub fn eye_basis_usable(&self, eye: &[Corner], (e1, e2): (usize, usize), cfg: &VoteConfig) -> bool {
+        let (Some(c1), Some(c2)) = (eye.get(e1), eye.get(e2)) else { return false };
+        let Some(frame) = BasisFrame::new([c1.x as f64, c1.y as f64], [c2.x as f64, c2.y as f64]) else { return false };
+        let phi = orientation_key(c1.orientation as f64, c2.orientation as f64, frame.angle);
+        wrap_quarter(phi).abs() >= (self.config.axis_exclusion_deg + cfg.orientation_tolerance_deg).to_radians()
+    }
+
+    /// The feature orientations, radians mod 90°.
+    pub fn orientations(&self) -> &[f32] {
+        &self.orientations
+    }
+}
+
+/// Where an index's bytes go.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct MemoryAccount {
+    /// Hash entries (4 bytes each).
+    pub entries: usize,
+    /// Bases (two feature ids and a Z key).
+    pub bases: usize,
+    /// Feature positions and orientations.
+    pub points: usize,
+    /// Bin offsets.
+    pub bins: usize,
+}
+
+impl MemoryAccount {
+    /// The total.
+    pub fn total(&self) -> usize {
+        self.entries + self.bases + self.points + self.bins
+    }
+}
