@@ -97,15 +97,7 @@ fn time_per_eye(cfg: &DetectorConfig) -> Result<f64> {
 
 /// Runs the table and writes it into `docs/BENCHMARKS.md`.
 pub fn run(root: &Path, seed: u64, eyes: u64) -> Result<()> {
-    let mut cfg = DetectorConfig::default();
-    if let Ok(v) = std::env::var("WL_CAP") { cfg.max_per_cell = v.parse()?; }
-    if let Ok(v) = std::env::var("WL_MIN") { cfg.min_strength = v.parse()?; }
-    if let Ok(v) = std::env::var("WL_SI") { cfg.integration_sigma_px = v.parse()?; }
-    if let Ok(v) = std::env::var("WL_SD") { cfg.derivative_sigma_px = v.parse()?; }
-    if let Ok(v) = std::env::var("WL_NF") { cfg.noise_floor_factor = v.parse()?; }
-    if let Ok(v) = std::env::var("WL_NMS") { cfg.nms_radius_px = v.parse()?; }
-    if let Ok(v) = std::env::var("WL_SUB") { cfg.subpixel = v == "1"; }
-    let only = std::env::var("WL_ONLY").ok();
+    let cfg = DetectorConfig::default();
     let mut settings: Vec<(String, VariationConfig)> = vec![("clean".into(), VariationConfig::clean())];
     for k in VariationKind::ALL {
         settings.push((k.name().into(), VariationConfig::only(k)));
@@ -113,7 +105,6 @@ pub fn run(root: &Path, seed: u64, eyes: u64) -> Result<()> {
     settings.push(("all combined".into(), VariationConfig::full()));
     let mut rows = Vec::new();
     for (name, v) in settings {
-        if only.as_ref().is_some_and(|o| !o.split(',').any(|x| x == name)) { continue; }
         let row = measure(&name, v, seed, eyes, &cfg)?;
         eprintln!(
             "{:<14} repeatability {:5.1} %  median error {:.3} px",

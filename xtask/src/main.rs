@@ -5,6 +5,7 @@
 //! - `eval`: the main job — localization rates, errors and times on the synthetic wafer.
 
 mod draw;
+mod eval;
 mod features;
 mod progress;
 mod report;
@@ -40,6 +41,28 @@ enum Task {
         #[arg(long, default_value = "4096,4096", value_parser = parse_size)]
         map_size: (u32, u32),
     },
+    /// The main job: localize eye-points on the synthetic wafer and print the hit / false-alarm /
+    /// miss table; writes target/eval/ (report.md, summary.json, bases.png, failures.png).
+    Eval {
+        /// Dataset seed (tune on 1; report 2 and 3 too).
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Eye-points in the main pass.
+        #[arg(long, default_value_t = 10_000)]
+        eyes: u64,
+        /// Map size in px, `W,H`.
+        #[arg(long, default_value = "4096,4096", value_parser = parse_size)]
+        map_size: (u32, u32),
+        /// Eye-points of each side study (plain bins, each variation alone); 0 skips them.
+        #[arg(long, default_value_t = 2000)]
+        side_eyes: u64,
+        /// Eye-points timed one by one on one thread.
+        #[arg(long, default_value_t = 500)]
+        timing_eyes: u64,
+        /// The CI regression run: 1,000 eye-points, no side studies, and fail outside the gates.
+        #[arg(long)]
+        quick: bool,
+    },
     /// Measure corner repeatability and accuracy per variation; writes the table into docs/BENCHMARKS.md.
     Features {
         /// Dataset seed.
@@ -64,6 +87,11 @@ fn parse_size(s: &str) -> Result<(u32, u32), String> {
     Ok((w, h))
 }
 
+/// The `--quick` gate's hit-rate floor: a little below the measured figure (docs/BENCHMARKS.md).
+const GATE_MIN_HIT: f64 = 0.50;
+/// The `--quick` gate's miss-rate ceiling.
+const GATE_MAX_MISS: f64 = 0.50;
+
 /// The workspace root (xtask lives one level below it).
 fn project_root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().map(PathBuf::from).unwrap_or_default()
@@ -77,7 +105,22 @@ fn main() -> Result<()> {
             }
             synth::write_dataset(&out, SynthConfig { seed, map_size, ..SynthConfig::default() }, eyes)
         }
-        Task::Features { seed, eyes, picture: Some(index) } => {
+        Task::Eval { seed, eyes, map_size, side_eyes, timing_eyes, quick } => {
+            let opts = if quick {
+                eval::EvalOptions {
+                    seed,
+                    eyes: 1000,
+                    map_size,
+                    side_eyes: 0,
+                    timing_eyes: 200,
+                    gate: Some(eval::Gate { min_hit_rate: GATE_MIN_HIT, max_false_alarms: 2, max_miss_rate: GATE_MAX_MISS }),
+                }
+            } else {
+                eval::EvalOptions { seed, eyes, map_size, side_eyes, timing_eyes, gate: None }
+            };
+            eval::run(&project_root(), &opts)
+        }
+        Task::Features { seed, picture: Some(index), .. } => {
             features::picture(&project_root().join("target/corners.png"), seed, index, waferloc_synth::VariationConfig::clean())
         }
         Task::Features { seed, eyes, picture: None } => features::run(&project_root(), seed, eyes),

@@ -18,6 +18,10 @@ pub struct Corner {
     /// Dominant edge direction modulo 90°, radians in `[-π/4, π/4)`: for Manhattan geometry the
     /// direction of the layout grid, which rotates with the image and ignores polarity.
     pub orientation: f32,
+    /// Direction from the corner into its arms (towards the centroid of the gradient energy
+    /// around it), radians in `(-π, π]`, or NaN where the arms balance out. Tells an L-corner
+    /// from the same corner turned by 180°, whatever the polarity.
+    pub bisector: f32,
 }
 
 /// Detector parameters. Lengths in px of the image being read.
@@ -38,7 +42,7 @@ pub struct DetectorConfig {
     pub nms_radius_px: u32,
     /// Side of the square cells that share the cap. Default 64.
     pub cell_px: u32,
-    /// At most this many corners per cell, strongest first. Default 16.
+    /// At most this many corners per cell, strongest first. Default 12.
     pub max_per_cell: usize,
     /// Corners closer than this to the border are dropped. Default 4.
     pub border_px: u32,
@@ -56,7 +60,7 @@ impl Default for DetectorConfig {
             min_strength: 0.12,
             nms_radius_px: 2,
             cell_px: 64,
-            max_per_cell: 16,
+            max_per_cell: 12,
             border_px: 4,
             subpixel: true,
         }
@@ -225,11 +229,13 @@ fn refine(f: &Fields, x: usize, y: usize, strength: f32, cfg: &DetectorConfig) -
     let s2 = 2.0 * (cfg.integration_sigma_px * 1.5).powi(2);
     let (mut cx, mut cy) = (x as f32, y as f32);
     let mut orient = (0f32, 0f32);
+    let mut arms = (0f32, 0f32, 0f32);
     let passes = if cfg.subpixel { 2 } else { 1 };
     for pass in 0..passes {
         let (ix, iy) = (cx.round() as isize, cy.round() as isize);
         let (mut a, mut b, mut c, mut bx, mut by) = (0f64, 0f64, 0f64, 0f64, 0f64);
         orient = (0.0, 0.0);
+        arms = (0.0, 0.0, 0.0);
         for dy in -rad..=rad {
             let yy = iy + dy;
             if yy < 0 || yy >= f.h as isize {
@@ -255,6 +261,10 @@ fn refine(f: &Fields, x: usize, y: usize, strength: f32, cfg: &DetectorConfig) -
                 let n = (gx * gx + gy * gy).max(1e-20);
                 orient.0 += wt * (re2 * re2 - im2 * im2) / n;
                 orient.1 += wt * (2.0 * re2 * im2) / n;
+                let e = wt * (gx * gx + gy * gy);
+                arms.0 += e * (px - cx);
+                arms.1 += e * (py - cy);
+                arms.2 += e;
             }
         }
         if pass == passes - 1 && !cfg.subpixel {
@@ -274,7 +284,10 @@ fn refine(f: &Fields, x: usize, y: usize, strength: f32, cfg: &DetectorConfig) -
         cy = ny;
     }
     let orientation = orient.1.atan2(orient.0) / 4.0;
-    Corner { x: cx, y: cy, strength, orientation: wrap_quarter(orientation) }
+    // The arms' pull must be a fair part of the window radius to give a direction.
+    let pull = (arms.0 * arms.0 + arms.1 * arms.1).sqrt() / arms.2.max(1e-20);
+    let bisector = if pull > 0.25 { arms.1.atan2(arms.0) } else { f32::NAN };
+    Corner { x: cx, y: cy, strength, orientation: wrap_quarter(orientation), bisector }
 }
 
 /// Wraps an angle into `[-π/4, π/4)`.

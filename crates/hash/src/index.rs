@@ -17,7 +17,7 @@ pub struct IndexConfig {
     /// The eye-point scales the index must serve (map px per eye px). Default 0.8–1.25.
     pub scale_range: [f64; 2],
     /// Neighbourhood hashed per basis: points within this many basis lengths of its midpoint.
-    /// Default 1.0.
+    /// Default 0.7.
     pub neighbourhood: f64,
     /// Bases whose orientation key lies within this of 0 (axis-aligned pairs, very common in
     /// Manhattan layouts) are not stored, degrees. Default 3.
@@ -40,7 +40,7 @@ impl Default for IndexConfig {
             basis_min_px: 40.0,
             basis_max_px: 80.0,
             scale_range: [0.8, 1.25],
-            neighbourhood: 1.0,
+            neighbourhood: 0.7,
             axis_exclusion_deg: 3.0,
             binning: Binning::Rehashed,
             bins_a: 14,
@@ -160,7 +160,7 @@ pub struct VoteConfig {
     pub feature_sigma_px: f64,
     /// Voting-region radius in standard deviations. Default 2.5.
     pub voting_k: f64,
-    /// Orientation-key tolerance, degrees. Default 2.0.
+    /// Orientation-key tolerance, degrees. Default 4.0.
     pub orientation_tolerance_deg: f64,
     /// Fewest votes for a candidate. Default 4.
     pub min_votes: u32,
@@ -170,7 +170,7 @@ pub struct VoteConfig {
 
 impl Default for VoteConfig {
     fn default() -> Self {
-        Self { feature_sigma_px: 0.35, voting_k: 2.5, orientation_tolerance_deg: 2.0, min_votes: 4, max_candidates: 4 }
+        Self { feature_sigma_px: 0.35, voting_k: 2.5, orientation_tolerance_deg: 4.0, min_votes: 4, max_candidates: 4 }
     }
 }
 

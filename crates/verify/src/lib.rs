@@ -1,1 +1,418 @@
-//! placeholder
+//! Verification of a candidate pose: correspondences, RANSAC, a least-squares similarity refit,
+//! and a test that controls false alarms (BRIEF §2.5; the paper's §2).
+//!
+//! Input: the eye-point's feature points ([`EyeFeatures`], held in a Delaunay triangulation whose
+//! Voronoi cells answer nearest-neighbour queries in O(log n)), the map points near a candidate
+//! location, and an approximate eye → map similarity (from one basis correspondence). Output: a
+//! [`Hypothesis`] with the refitted similarity, its inliers, its RMS residual and the log10 of its
+//! expected number of false alarms — or nothing.
+//!
+//! The decision rule ([`chance_log10`]): under the null hypothesis that the pose is wrong, each of
+//! the `m` map points projected into the field lands within the tolerance τ of some eye feature
+//! with probability `p = 1 − exp(−ρ·π·τ²)`, ρ the eye's feature density; the number of such
+//! matches is then Binomial(m, p). A hypothesis with `k` inliers is accepted only when
+//! `log10(N · P[X ≥ k]) ≤ threshold`, `N` the number of hypotheses the query tried: an a-contrario
+//! test in the manner of astrometry.net's log-odds verification. The Binomial model assumes
+//! features scattered independently; Manhattan layouts are more regular than that, which is why
+//! the threshold is strict and why ambiguity (a second distinct location that also passes) is
+//! decided by the caller.
+//!
+//! Invariants: takes points and similarities, never hash entries; deterministic for a given seed;
+//! no I/O.
+
+mod similarity;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use spade::{DelaunayTriangulation, HasPosition, HierarchyHintGenerator, Point2, Triangulation};
+
+pub use similarity::Similarity;
+
+/// What can go wrong in verification.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum VerifyError {
+    /// An eye-point feature has a NaN or infinite coordinate, or too large to triangulate.
+    #[error("an eye-point feature cannot be triangulated")]
+    BadPoint,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Vertex {
+    p: Point2<f64>,
+    id: u32,
+}
+
+impl HasPosition for Vertex {
+    type Scalar = f64;
+    fn position(&self) -> Point2<f64> {
+        self.p
+    }
+}
+
+/// The eye-point's features with a Voronoi (Delaunay) structure for nearest-neighbour look-up.
+pub struct EyeFeatures {
+    points: Vec<[f64; 2]>,
+    directions: Vec<f64>,
+    tri: DelaunayTriangulation<Vertex, (), (), (), HierarchyHintGenerator<f64>>,
+    field: (u32, u32),
+}
+
+impl EyeFeatures {
+    /// Triangulates the eye-point's feature points (eye px) of a `field` = `(w, h)` image.
+    ///
+    /// # Runtime
+    /// O(n log n).
+    pub fn new(points: Vec<[f64; 2]>, field: (u32, u32)) -> Result<Self, VerifyError> {
+        let verts: Vec<Vertex> = points
+            .iter()
+            .enumerate()
+            .map(|(i, p)| Vertex { p: Point2::new(p[0], p[1]), id: i as u32 })
+            .collect();
+        let tri = DelaunayTriangulation::bulk_load(verts).map_err(|_| VerifyError::BadPoint)?;
+        Ok(Self { points, directions: Vec::new(), tri, field })
+    }
+
+    /// Adds each point's direction (radians; NaN where unknown), such as a corner's bisector:
+    /// a match then also needs the directions to agree under the pose.
+    pub fn with_directions(mut self, directions: Vec<f64>) -> Self {
+        if directions.len() == self.points.len() {
+            self.directions = directions;
+        }
+        self
+    }
+
+    /// The points.
+    pub fn points(&self) -> &[[f64; 2]] {
+        &self.points
+    }
+
+    /// The field size.
+    pub fn field(&self) -> (u32, u32) {
+        self.field
+    }
+
+    /// The nearest feature to `q` and its distance: the centre of the Voronoi cell holding `q`.
+    ///
+    /// # Runtime
+    /// O(log n) expected with the hierarchy hint generator.
+    pub fn nearest(&self, q: [f64; 2]) -> Option<(usize, f64)> {
+        let v = self.tri.nearest_neighbor(Point2::new(q[0], q[1]))?;
+        let d = v.data();
+        Some((d.id as usize, (d.p.x - q[0]).hypot(d.p.y - q[1])))
+    }
+
+    /// Features per px² of the field.
+    pub fn density(&self) -> f64 {
+        self.points.len() as f64 / (self.field.0 as f64 * self.field.1 as f64).max(1.0)
+    }
+}
+
+/// The O(n) reference for [`EyeFeatures::nearest`]: the nearest of `points` to `q`.
+pub fn brute_force_nearest(points: &[[f64; 2]], q: [f64; 2]) -> Option<(usize, f64)> {
+    points
+        .iter()
+        .enumerate()
+        .map(|(i, p)| (i, (p[0] - q[0]).hypot(p[1] - q[1])))
+        .min_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)))
+}
+
+/// Verification parameters.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct VerifyConfig {
+    /// Tolerance of the first matching round, around the basis's approximate pose, eye px.
+    /// Default 3.0.
+    pub search_tolerance_px: f64,
+    /// Inlier tolerance τ after refitting, eye px. Default 1.0.
+    pub inlier_tolerance_px: f64,
+    /// RANSAC iterations over two-point samples. Default 48.
+    pub ransac_iterations: usize,
+    /// Refit / rematch rounds after RANSAC. Default 2.
+    pub refine_rounds: usize,
+    /// Map points closer than this to the field's border are not tested, eye px. Default 3.
+    pub border_px: f64,
+    /// Fewest inliers for any answer. Default 10.
+    pub min_inliers: usize,
+    /// Where both points of a match carry a direction, they must agree within this under the
+    /// pose, degrees. Default 60.
+    pub direction_tolerance_deg: f64,
+}
+
+impl Default for VerifyConfig {
+    fn default() -> Self {
+        Self {
+            search_tolerance_px: 3.0,
+            inlier_tolerance_px: 1.0,
+            ransac_iterations: 48,
+            refine_rounds: 2,
+            border_px: 3.0,
+            min_inliers: 10,
+            direction_tolerance_deg: 60.0,
+        }
+    }
+}
+
+/// A verified pose.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Hypothesis {
+    /// Eye px → map px.
+    pub transform: Similarity,
+    /// `(eye index, map index)` of each inlier; map indices index the slice passed in.
+    pub inliers: Vec<(u32, u32)>,
+    /// Map points projected inside the field: the trials of the chance model.
+    pub tested: usize,
+    /// RMS residual of the inliers, eye px.
+    pub rms_px: f64,
+    /// log10 of the chance of at least this many inliers at a wrong pose, for one hypothesis.
+    pub chance_log10: f64,
+}
+
+/// log10 of `P[X ≥ k]` for X ~ Binomial(m, p), computed in logs (no overflow for any m).
+pub fn chance_log10(k: usize, m: usize, p: f64) -> f64 {
+    if k == 0 {
+        return 0.0;
+    }
+    if k > m || p <= 0.0 {
+        return f64::NEG_INFINITY;
+    }
+    if p >= 1.0 {
+        return 0.0;
+    }
+    let ln_choose = |n: usize, r: usize| ln_gamma(n as f64 + 1.0) - ln_gamma(r as f64 + 1.0) - ln_gamma((n - r) as f64 + 1.0);
+    let (lp, lq) = (p.ln(), (-p).ln_1p());
+    // Sum the tail from k upwards with log-sum-exp; terms fall off fast when k > m·p.
+    let terms: Vec<f64> = (k..=m).map(|j| ln_choose(m, j) + j as f64 * lp + (m - j) as f64 * lq).collect();
+    let top = terms.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let sum: f64 = terms.iter().map(|t| (t - top).exp()).sum();
+    (top + sum.ln()) / std::f64::consts::LN_10
+}
+
+/// ln Γ(x) for x > 0 (Lanczos, g = 7, n = 9; relative error ~1e-15).
+fn ln_gamma(x: f64) -> f64 {
+    const G: [f64; 9] = [
+        0.999_999_999_999_809_9,
+        676.520_368_121_885_1,
+        -1_259.139_216_722_402_8,
+        771.323_428_777_653_1,
+        -176.615_029_162_140_6,
+        12.507_343_278_686_905,
+        -0.138_571_095_265_720_12,
+        9.984_369_578_019_572e-6,
+        1.505_632_735_149_311_6e-7,
+    ];
+    if x < 0.5 {
+        let pi = std::f64::consts::PI;
+        return (pi / (pi * x).sin()).ln() - ln_gamma(1.0 - x);
+    }
+    let x = x - 1.0;
+    let mut a = G[0];
+    let t = x + 7.5;
+    for (i, g) in G.iter().enumerate().skip(1) {
+        a += g / (x + i as f64);
+    }
+    0.5 * (2.0 * std::f64::consts::PI).ln() + (x + 0.5) * t.ln() - t + a.ln()
+}
+
+/// Map points (map px) projected into the eye frame by `to_eye`, kept when inside the field.
+fn project(map: &[[f64; 2]], to_eye: &Similarity, field: (u32, u32), border: f64) -> Vec<(u32, [f64; 2])> {
+    let (w, h) = (field.0 as f64 - 1.0, field.1 as f64 - 1.0);
+    map.iter()
+        .enumerate()
+        .filter_map(|(i, &p)| {
+            let q = to_eye.apply(p);
+            (q[0] >= border && q[1] >= border && q[0] <= w - border && q[1] <= h - border).then_some((i as u32, q))
+        })
+        .collect()
+}
+
+/// The map side of a verification: points (map px) with optional directions (radians, NaN
+/// where unknown; empty for none).
+#[derive(Clone, Copy, Debug)]
+pub struct MapPoints<'a> {
+    /// Positions.
+    pub points: &'a [[f64; 2]],
+    /// Directions, one per point, or empty.
+    pub directions: &'a [f64],
+}
+
+struct Gate<'a> {
+    map_dirs: &'a [f64],
+    rotation: f64,
+    tolerance: f64,
+}
+
+impl Gate<'_> {
+    fn agrees(&self, eye: &EyeFeatures, ei: usize, mi: u32) -> bool {
+        let (Some(&e), Some(&m)) = (eye.directions.get(ei), self.map_dirs.get(mi as usize)) else { return true };
+        if !(e.is_finite() && m.is_finite()) {
+            return true;
+        }
+        let d = (m + self.rotation - e + 3.0 * std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+        d.abs() <= self.tolerance
+    }
+}
+
+/// Each projected map point matched to its nearest eye feature within `tol` (and agreeing in
+/// direction), one map point per eye feature (the nearer wins).
+fn correspond(eye: &EyeFeatures, projected: &[(u32, [f64; 2])], tol: f64, gate: &Gate) -> Vec<(u32, u32, f64)> {
+    let mut best: Vec<Option<(u32, f64)>> = vec![None; eye.points.len()];
+    for &(mi, q) in projected {
+        if let Some((ei, d)) = eye.nearest(q) {
+            if d <= tol && best[ei].is_none_or(|(_, bd)| d < bd) && gate.agrees(eye, ei, mi) {
+                best[ei] = Some((mi, d));
+            }
+        }
+    }
+    best.iter().enumerate().filter_map(|(ei, b)| b.map(|(mi, d)| (ei as u32, mi, d))).collect()
+}
+
+/// Verifies the pose `initial` (eye px → map px) of the eye-point against `map` (map points near
+/// the candidate location, map px).
+///
+/// Matches map points to eye features around the initial pose, runs RANSAC over two-point
+/// samples of those matches, then refits by least squares on all inliers and rematches
+/// (`refine_rounds` times). Returns `None` when fewer than `min_inliers` remain.
+///
+/// # Runtime
+/// O(m log n + R·c) for m map points, n eye features, R RANSAC iterations over c matches.
+pub fn verify(eye: &EyeFeatures, map: MapPoints, initial: &Similarity, cfg: &VerifyConfig, seed: u64) -> Option<Hypothesis> {
+    let field = eye.field;
+    let dirs = map.directions;
+    let map = map.points;
+    let gate = |t: &Similarity| Gate { map_dirs: dirs, rotation: t.b.atan2(t.a), tolerance: cfg.direction_tolerance_deg.to_radians() };
+    let to_eye = initial.inverse()?;
+    let projected = project(map, &to_eye, field, cfg.border_px);
+    let matches = correspond(eye, &projected, cfg.search_tolerance_px, &gate(&to_eye));
+    if matches.len() < cfg.min_inliers {
+        return None;
+    }
+    // RANSAC: the model is the similarity map → eye of two sampled matches.
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let tol2 = cfg.inlier_tolerance_px.powi(2);
+    let count = |t: &Similarity| {
+        matches
+            .iter()
+            .filter(|&&(ei, mi, _)| {
+                let q = t.apply(map[mi as usize]);
+                let e = eye.points[ei as usize];
+                (q[0] - e[0]).powi(2) + (q[1] - e[1]).powi(2) <= tol2
+            })
+            .count()
+    };
+    let mut best = to_eye;
+    let mut best_n = count(&to_eye);
+    for _ in 0..cfg.ransac_iterations {
+        let i = rng.random_range(0..matches.len());
+        let j = rng.random_range(0..matches.len());
+        if i == j {
+            continue;
+        }
+        let (a, b) = (matches[i], matches[j]);
+        let Some(t) = Similarity::from_pairs(map[a.1 as usize], map[b.1 as usize], eye.points[a.0 as usize], eye.points[b.0 as usize])
+        else {
+            continue;
+        };
+        // Poses far from the basis's are not this candidate.
+        if (t.scale() / to_eye.scale() - 1.0).abs() > 0.05 {
+            continue;
+        }
+        let n = count(&t);
+        if n > best_n {
+            best_n = n;
+            best = t;
+        }
+    }
+    // Refit on all inliers, rematch, repeat.
+    let mut current = best.inverse()?;
+    for _ in 0..cfg.refine_rounds.max(1) {
+        let to_eye = current.inverse()?;
+        let projected = project(map, &to_eye, field, cfg.border_px);
+        let inliers = correspond(eye, &projected, cfg.inlier_tolerance_px, &gate(&to_eye));
+        if inliers.len() < cfg.min_inliers {
+            return None;
+        }
+        let src: Vec<[f64; 2]> = inliers.iter().map(|m| eye.points[m.0 as usize]).collect();
+        let dst: Vec<[f64; 2]> = inliers.iter().map(|m| map[m.1 as usize]).collect();
+        current = Similarity::fit(&src, &dst)?;
+    }
+    let to_eye = current.inverse()?;
+    let projected = project(map, &to_eye, field, cfg.border_px);
+    let inliers = correspond(eye, &projected, cfg.inlier_tolerance_px, &gate(&to_eye));
+    if inliers.len() < cfg.min_inliers {
+        return None;
+    }
+    let sq: f64 = inliers
+        .iter()
+        .map(|m| {
+            let q = to_eye.apply(map[m.1 as usize]);
+            let e = eye.points[m.0 as usize];
+            (q[0] - e[0]).powi(2) + (q[1] - e[1]).powi(2)
+        })
+        .sum();
+    let rms_px = (sq / inliers.len() as f64).sqrt();
+    let p = 1.0 - (-eye.density() * std::f64::consts::PI * tol2).exp();
+    let chance = chance_log10(inliers.len(), projected.len(), p);
+    Some(Hypothesis {
+        transform: current,
+        inliers: inliers.iter().map(|m| (m.0, m.1)).collect(),
+        tested: projected.len(),
+        rms_px,
+        chance_log10: chance,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn lcg_points(n: usize, seed: u64, side: f64) -> Vec<[f64; 2]> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        (0..n).map(|_| [rng.random_range(0.0..side), rng.random_range(0.0..side)]).collect()
+    }
+
+    #[test]
+    fn voronoi_nearest_matches_brute_force() {
+        for &n in &[1usize, 2, 10, 200, 2000] {
+            let pts = lcg_points(n, n as u64, 256.0);
+            let eye = EyeFeatures::new(pts.clone(), (256, 256)).unwrap();
+            for q in lcg_points(300, 99, 300.0) {
+                let (a, da) = eye.nearest(q).unwrap();
+                let (b, db) = brute_force_nearest(&pts, q).unwrap();
+                assert!((da - db).abs() < 1e-9, "n={n} q={q:?} {a} {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn binomial_tail_is_right() {
+        // P[X ≥ 1] for Binomial(10, 0.1) = 1 − 0.9^10.
+        let want = (1.0 - 0.9f64.powi(10)).log10();
+        assert!((chance_log10(1, 10, 0.1) - want).abs() < 1e-9);
+        assert!((chance_log10(10, 10, 0.5) - 0.5f64.powi(10).log10()).abs() < 1e-9);
+        assert_eq!(chance_log10(11, 10, 0.5), f64::NEG_INFINITY);
+        assert!(chance_log10(40, 5000, 0.001) < -10.0);
+    }
+
+    #[test]
+    fn recovers_a_pose_from_a_rough_start() {
+        let truth = Similarity { a: 1.1 * 0.6f64.cos(), b: 1.1 * 0.6f64.sin(), tx: 500.0, ty: 300.0 };
+        let eye_pts = lcg_points(120, 5, 256.0);
+        let map: Vec<[f64; 2]> = eye_pts.iter().map(|&p| truth.apply(p)).chain(lcg_points(50, 6, 900.0)).collect();
+        let eye = EyeFeatures::new(eye_pts, (256, 256)).unwrap();
+        let rough = Similarity { tx: truth.tx + 1.2, ty: truth.ty - 0.8, a: truth.a * 1.004, ..truth };
+        let h = verify(&eye, MapPoints { points: &map, directions: &[] }, &rough, &VerifyConfig::default(), 1).unwrap();
+        assert!(h.inliers.len() >= 110, "{}", h.inliers.len());
+        assert!((h.transform.tx - truth.tx).abs() < 1e-6 && (h.transform.a - truth.a).abs() < 1e-9);
+        assert!(h.chance_log10 < -50.0);
+    }
+
+    #[test]
+    fn random_points_do_not_verify() {
+        let eye = EyeFeatures::new(lcg_points(120, 7, 256.0), (256, 256)).unwrap();
+        let map = lcg_points(300, 8, 400.0);
+        let start = Similarity { tx: 50.0, ty: 50.0, ..Similarity::IDENTITY };
+        if let Some(h) = verify(&eye, MapPoints { points: &map, directions: &[] }, &start, &VerifyConfig::default(), 1) {
+            assert!(h.chance_log10 > -3.0, "{h:?}");
+        }
+    }
+}

@@ -1,0 +1,412 @@
+//! Localization: features → bases → votes → verification → decision.
+
+use serde::{Deserialize, Serialize};
+use waferloc_features::{detect_corners, Corner, DetectorConfig, GrayImage};
+use waferloc_hash::{select_bases, Vote, VoteConfig, VoteStats};
+use waferloc_quadtree::Region;
+use waferloc_verify::{verify, EyeFeatures, Hypothesis, MapPoints, Similarity, VerifyConfig};
+
+use crate::map::WaferMap;
+use crate::Error;
+
+/// How the localizer works. Defaults are the tuned ones of the standard benchmark.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LocalizerConfig {
+    /// Corner detection in the eye-point.
+    pub detector: DetectorConfig,
+    /// Voting.
+    pub vote: VoteConfig,
+    /// Verification.
+    pub verify: VerifyConfig,
+    /// Bases tried, at most (1–8 in the paper's sense; each is voted in both orders). Default 8.
+    pub max_bases: usize,
+    /// Accept a pose when log10 of its expected number of false alarms is at most this.
+    /// Default −25: the Binomial chance model is optimistic on Manhattan layouts, whose
+    /// rectangles match themselves turned by 180°; the eval shows where hits and false alarms lie.
+    pub max_false_alarm_log10: f64,
+    /// Hypotheses counted per verification in the false-alarm budget (the freedom RANSAC and
+    /// refitting add). Default 20.
+    pub hypotheses_per_verification: f64,
+    /// A second distinct pose whose inliers reach this fraction of the best's makes the answer
+    /// ambiguous. Default 0.7.
+    pub ambiguity_ratio: f64,
+    /// Poses whose centres differ by more than this are distinct, map px. Default 3.
+    pub distinct_px: f64,
+    /// Stop early once a pose has been accepted with log10 false alarms at most this
+    /// (and at least two bases have been tried). Default −60.
+    pub early_stop_log10: f64,
+}
+
+impl Default for LocalizerConfig {
+    fn default() -> Self {
+        Self {
+            detector: DetectorConfig::default(),
+            vote: VoteConfig::default(),
+            verify: VerifyConfig::default(),
+            max_bases: 8,
+            max_false_alarm_log10: -25.0,
+            hypotheses_per_verification: 20.0,
+            ambiguity_ratio: 0.7,
+            distinct_px: 3.0,
+            early_stop_log10: -60.0,
+        }
+    }
+}
+
+impl LocalizerConfig {
+    /// Checks ranges; errors name the field.
+    pub fn validate(&self) -> Result<(), Error> {
+        self.detector.validate()?;
+        let bad = |field: &'static str, value: f64| Err(Error::InvalidConfig { field, value });
+        if self.max_bases == 0 || self.max_bases > 64 {
+            return bad("max_bases", self.max_bases as f64);
+        }
+        let v = &self.vote;
+        if !(v.feature_sigma_px.is_finite() && v.feature_sigma_px > 0.0) {
+            return bad("vote.feature_sigma_px", v.feature_sigma_px);
+        }
+        if !(v.voting_k.is_finite() && v.voting_k > 0.0 && v.voting_k < 20.0) {
+            return bad("vote.voting_k", v.voting_k);
+        }
+        if !(v.orientation_tolerance_deg.is_finite() && (0.0..45.0).contains(&v.orientation_tolerance_deg)) {
+            return bad("vote.orientation_tolerance_deg", v.orientation_tolerance_deg);
+        }
+        let r = &self.verify;
+        for (f, x) in [("verify.search_tolerance_px", r.search_tolerance_px), ("verify.inlier_tolerance_px", r.inlier_tolerance_px)] {
+            if !(x.is_finite() && x > 0.0 && x < 50.0) {
+                return bad(f, x);
+            }
+        }
+        if r.min_inliers < 3 {
+            return bad("verify.min_inliers", r.min_inliers as f64);
+        }
+        for (f, x) in [
+            ("max_false_alarm_log10", self.max_false_alarm_log10),
+            ("early_stop_log10", self.early_stop_log10),
+            ("hypotheses_per_verification", self.hypotheses_per_verification),
+            ("ambiguity_ratio", self.ambiguity_ratio),
+            ("distinct_px", self.distinct_px),
+        ] {
+            if !x.is_finite() {
+                return bad(f, x);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A found pose.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Found {
+    /// Eye px → map px, `[a, b, tx, ty]` (BRIEF §3).
+    pub transform: [f64; 4],
+    /// Where the eye-point's centre lies on the map, map px.
+    pub center: [f64; 2],
+    /// Rotation, degrees.
+    pub angle_deg: f64,
+    /// Scale, map px per eye px.
+    pub scale: f64,
+    /// Inlier correspondences.
+    pub inliers: usize,
+    /// RMS residual of the inliers, eye px.
+    pub rms_px: f64,
+    /// log10 of the expected number of false alarms of this answer.
+    pub false_alarm_log10: f64,
+    /// `1 − 10^false_alarm_log10`, clamped to [0, 1].
+    pub confidence: f64,
+    /// The inliers as `(eye point, map point)` pairs, eye px and map px (for pictures).
+    pub matches: Vec<([f64; 2], [f64; 2])>,
+}
+
+/// Why nothing was found.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "reason")]
+pub enum NotFoundReason {
+    /// The eye-point has too few corners (blank, blurred away, obliterated).
+    TooFewFeatures {
+        /// Corners found.
+        found: usize,
+    },
+    /// No pair of corners makes a usable basis.
+    NoBasis,
+    /// No stored basis collected enough votes.
+    NoCandidate,
+    /// Candidates were verified but none passed the false-alarm test.
+    NotVerified {
+        /// The best candidate's inliers.
+        best_inliers: usize,
+        /// Its log10 expected false alarms.
+        best_false_alarm_log10: f64,
+    },
+}
+
+/// The answer for one eye-point: a value, never an error, whatever the eye-point shows.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "status")]
+pub enum Localization {
+    /// One location explains the eye-point, beyond chance.
+    Found(Found),
+    /// Nothing explains it beyond chance.
+    NotFound(NotFoundReason),
+    /// Several distinct locations explain it about equally well (repetitive structure).
+    Ambiguous {
+        /// The candidate transforms, best first.
+        candidates: Vec<[f64; 4]>,
+    },
+}
+
+impl Localization {
+    /// The found pose, if any.
+    pub fn found(&self) -> Option<&Found> {
+        match self {
+            Localization::Found(f) => Some(f),
+            _ => None,
+        }
+    }
+
+    /// `"found"`, `"not_found"` or `"ambiguous"`.
+    pub fn status(&self) -> &'static str {
+        match self {
+            Localization::Found(_) => "found",
+            Localization::NotFound(_) => "not_found",
+            Localization::Ambiguous { .. } => "ambiguous",
+        }
+    }
+}
+
+/// The answer after each of the first K bases, and the work done: for sweeps over K.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Trace {
+    /// `answers[k]` is the answer after bases `0..=k` (repeated after an early stop, so the
+    /// vector always has `max_bases` entries).
+    pub answers: Vec<Localization>,
+    /// Corners found in the eye-point.
+    pub eye_features: usize,
+    /// Votes' work.
+    pub stats: VoteStats,
+    /// Verifications run.
+    pub verifications: usize,
+}
+
+/// Localizes eye-points on one map. `Send + Sync`: share one across threads.
+pub struct Localizer<'m> {
+    map: &'m WaferMap,
+    config: LocalizerConfig,
+}
+
+struct Scored {
+    hypothesis: Hypothesis,
+    center: [f64; 2],
+    matches: Vec<([f64; 2], [f64; 2])>,
+}
+
+impl<'m> Localizer<'m> {
+    /// A localizer on `map`; errors when the config is out of range.
+    pub fn new(map: &'m WaferMap, config: LocalizerConfig) -> Result<Self, Error> {
+        config.validate()?;
+        Ok(Self { map, config })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &LocalizerConfig {
+        &self.config
+    }
+
+    /// Absolute localization: anywhere on the map.
+    pub fn localize(&self, eye: &GrayImage) -> Result<Localization, Error> {
+        Ok(self.trace(eye, None)?.answers.pop().unwrap_or(Localization::NotFound(NotFoundReason::NoBasis)))
+    }
+
+    /// Incremental localization: the eye-point's centre is known to lie in `region` (map px);
+    /// only index entries that an eye-point centred there could touch are visited.
+    pub fn localize_in(&self, eye: &GrayImage, region: Region) -> Result<Localization, Error> {
+        Ok(self.trace(eye, Some(region))?.answers.pop().unwrap_or(Localization::NotFound(NotFoundReason::NoBasis)))
+    }
+
+    /// The answer after each basis, with the work done.
+    pub fn trace(&self, eye: &GrayImage, region: Option<Region>) -> Result<Trace, Error> {
+        if let Some(r) = region {
+            if ![r.x0, r.y0, r.x1, r.y1].iter().all(|v| v.is_finite()) {
+                return Err(Error::InvalidRegion);
+            }
+        }
+        let cfg = &self.config;
+        let k_max = cfg.max_bases;
+        let field = (eye.width(), eye.height());
+        let corners: Vec<Corner> = detect_corners(eye, &cfg.detector)?;
+        let mut trace = Trace { answers: Vec::with_capacity(k_max), eye_features: corners.len(), stats: VoteStats::default(), verifications: 0 };
+        let fill = |trace: &mut Trace, answer: Localization| {
+            while trace.answers.len() < k_max {
+                trace.answers.push(answer.clone());
+            }
+        };
+        if corners.len() < cfg.verify.min_inliers {
+            fill(&mut trace, Localization::NotFound(NotFoundReason::TooFewFeatures { found: corners.len() }));
+            return Ok(trace);
+        }
+        let bases = select_bases(self.map.index(), &corners, field, k_max, &cfg.vote);
+        if bases.is_empty() {
+            fill(&mut trace, Localization::NotFound(NotFoundReason::NoBasis));
+            return Ok(trace);
+        }
+        let eye_pts: Vec<[f64; 2]> = corners.iter().map(|c| [c.x as f64, c.y as f64]).collect();
+        let eye_features = EyeFeatures::new(eye_pts, field)?.with_directions(corners.iter().map(|c| c.bisector as f64).collect());
+        let [s_lo, s_hi] = self.map.index().config().scale_range;
+        let s_max = self.map.index().config().scale_range[1];
+        let reach = s_max * (field.0 as f64).hypot(field.1 as f64) / 2.0;
+        let filter = region.map(|r| self.map.index().region_filter(&r.grown(reach)));
+        let mut scored: Vec<Scored> = Vec::new();
+        let mut votes: Vec<Vote> = Vec::new();
+        let mut any_candidate = false;
+        for (k, &(e1, e2)) in bases.iter().enumerate() {
+            for order in [(e1, e2), (e2, e1)] {
+                votes.clear();
+                self.map.index().vote(&corners, order, filter.as_deref(), &cfg.vote, &mut trace.stats, &mut votes);
+                for v in &votes {
+                    any_candidate = true;
+                    let Some((m1, m2)) = self.map.index().basis_points(v.basis) else { continue };
+                    let (c1, c2) = (&corners[order.0], &corners[order.1]);
+                    let Some(initial) = Similarity::from_pairs([c1.x as f64, c1.y as f64], [c2.x as f64, c2.y as f64], m1, m2) else {
+                        continue;
+                    };
+                    let center = initial.apply(eye_center(field));
+                    if scored.iter().any(|s| dist(s.center, center) <= cfg.distinct_px) {
+                        continue; // Already verified this pose.
+                    }
+                    let (map_pts, map_dirs) = self.map.points_near(&initial, field);
+                    trace.verifications += 1;
+                    let seed = (k as u64) << 32 | v.basis as u64;
+                    let map_side = MapPoints { points: &map_pts, directions: &map_dirs };
+                    if let Some(h) = verify(&eye_features, map_side, &initial, &cfg.verify, seed) {
+                        let center = h.transform.apply(eye_center(field));
+                        // A pose at a scale the map does not serve is no answer.
+                        let s = h.transform.scale();
+                        if s < s_lo * 0.98 || s > s_hi * 1.02 {
+                            continue;
+                        }
+                        if region.is_some_and(|r| !r.grown(cfg.distinct_px).contains(center)) {
+                            continue;
+                        }
+                        if scored.iter().any(|s| dist(s.center, center) <= cfg.distinct_px) {
+                            continue;
+                        }
+                        let matches = h.inliers.iter().map(|&(e, m)| (eye_features.points()[e as usize], map_pts[m as usize])).collect();
+                        scored.push(Scored { hypothesis: h, center, matches });
+                    }
+                }
+            }
+            let answer = self.decide(&mut scored, trace.verifications, any_candidate, &eye_features);
+            let stop = k + 1 >= 2 && answer.found().is_some_and(|f| f.false_alarm_log10 <= cfg.early_stop_log10);
+            trace.answers.push(answer);
+            if stop {
+                break;
+            }
+        }
+        let last = trace.answers.last().cloned().unwrap_or(Localization::NotFound(NotFoundReason::NoBasis));
+        fill(&mut trace, last);
+        Ok(trace)
+    }
+
+    /// Poses that explain the eye-point as well as `best` does but elsewhere: the best pose
+    /// shifted by the map's own most frequent displacement vectors (its lattice, where the
+    /// structure repeats), re-verified. Empty when the map around the pose does not repeat.
+    fn repeats(&self, best: &Scored, eye: &EyeFeatures) -> Vec<[f64; 4]> {
+        let cfg = &self.config;
+        let field = eye.field();
+        let t = best.hypothesis.transform;
+        let (pts, _) = self.map.points_near(&t, field);
+        let reach = 0.6 * t.scale() * field.0.min(field.1) as f64;
+        let mut hist: std::collections::HashMap<(i64, i64), usize> = std::collections::HashMap::new();
+        for (i, p) in pts.iter().enumerate() {
+            for q in &pts[i + 1..] {
+                let d = [q[0] - p[0], q[1] - p[1]];
+                let n = d[0].hypot(d[1]);
+                if n < 4.0 || n > reach {
+                    continue;
+                }
+                // Count d and −d alike.
+                let key = if d[1] > 0.0 || (d[1] == 0.0 && d[0] > 0.0) { d } else { [-d[0], -d[1]] };
+                *hist.entry(((key[0] / 2.0).round() as i64, (key[1] / 2.0).round() as i64)).or_default() += 1;
+            }
+        }
+        let mut top: Vec<((i64, i64), usize)> = hist.into_iter().collect();
+        top.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
+        let floor = (0.25 * best.hypothesis.inliers.len() as f64).max(cfg.verify.min_inliers as f64) as usize;
+        let mut out = Vec::new();
+        for ((dx, dy), count) in top.into_iter().take(3) {
+            if count < floor {
+                break;
+            }
+            for sign in [1.0, -1.0] {
+                let shifted = Similarity { tx: t.tx + sign * 2.0 * dx as f64, ty: t.ty + sign * 2.0 * dy as f64, ..t };
+                let (sp, sd) = self.map.points_near(&shifted, field);
+                let side = MapPoints { points: &sp, directions: &sd };
+                if let Some(h) = verify(eye, side, &shifted, &cfg.verify, 7) {
+                    let c = h.transform.apply(eye_center(field));
+                    if dist(c, best.center) > cfg.distinct_px
+                        && h.inliers.len() as f64 >= cfg.ambiguity_ratio * best.hypothesis.inliers.len() as f64
+                    {
+                        out.push(h.transform.to_array());
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    fn decide(&self, scored: &mut [Scored], verifications: usize, any_candidate: bool, eye: &EyeFeatures) -> Localization {
+        let cfg = &self.config;
+        if scored.is_empty() {
+            return Localization::NotFound(if any_candidate {
+                NotFoundReason::NotVerified { best_inliers: 0, best_false_alarm_log10: 0.0 }
+            } else {
+                NotFoundReason::NoCandidate
+            });
+        }
+        let budget = ((verifications.max(1)) as f64 * cfg.hypotheses_per_verification).log10();
+        scored.sort_by(|a, b| {
+            b.hypothesis.inliers.len().cmp(&a.hypothesis.inliers.len()).then(a.hypothesis.chance_log10.total_cmp(&b.hypothesis.chance_log10))
+        });
+        let nfa = |s: &Scored| budget + s.hypothesis.chance_log10;
+        let best = &scored[0];
+        let best_nfa = nfa(best);
+        if best_nfa > cfg.max_false_alarm_log10 {
+            return Localization::NotFound(NotFoundReason::NotVerified {
+                best_inliers: best.hypothesis.inliers.len(),
+                best_false_alarm_log10: best_nfa,
+            });
+        }
+        let rivals: Vec<&Scored> = scored[1..]
+            .iter()
+            .filter(|s| s.hypothesis.inliers.len() as f64 >= cfg.ambiguity_ratio * best.hypothesis.inliers.len() as f64)
+            .collect();
+        let repeats = if rivals.is_empty() { self.repeats(best, eye) } else { Vec::new() };
+        if !rivals.is_empty() || !repeats.is_empty() {
+            let mut candidates = vec![best.hypothesis.transform.to_array()];
+            candidates.extend(rivals.iter().map(|s| s.hypothesis.transform.to_array()));
+            candidates.extend(repeats);
+            return Localization::Ambiguous { candidates };
+        }
+        let h = &best.hypothesis;
+        let t = h.transform;
+        Localization::Found(Found {
+            transform: t.to_array(),
+            center: best.center,
+            angle_deg: t.angle_deg(),
+            scale: t.scale(),
+            inliers: h.inliers.len(),
+            rms_px: h.rms_px,
+            false_alarm_log10: best_nfa,
+            confidence: (1.0 - 10f64.powf(best_nfa)).clamp(0.0, 1.0),
+            matches: best.matches.clone(),
+        })
+    }
+}
+
+fn eye_center(field: (u32, u32)) -> [f64; 2] {
+    [(field.0 as f64 - 1.0) / 2.0, (field.1 as f64 - 1.0) / 2.0]
+}
+
+fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+    (a[0] - b[0]).hypot(a[1] - b[1])
+}

@@ -1,0 +1,134 @@
+//! The wafer map: its features, their geometric-hash index and a quadtree over their positions.
+
+use serde::{Deserialize, Serialize};
+use waferloc_features::{detect_corners_tiled, Corner, DetectorConfig, FeatureError, GrayImage};
+use waferloc_hash::{HashIndex, IndexConfig};
+use waferloc_quadtree::{LinearQuadtree, Region, ZGrid};
+use waferloc_verify::Similarity;
+
+use crate::Error;
+
+/// How a map is built.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MapConfig {
+    /// Corner detection on the map. The default keeps 20 corners per cell where an eye-point
+    /// keeps 12, so the map holds the corners an eye-point at any scale in range may see.
+    pub detector: DetectorConfig,
+    /// The index.
+    pub index: IndexConfig,
+    /// Map tiles are read this large (plus margins) while detecting, px. Default 1024.
+    pub tile_px: u32,
+}
+
+impl Default for MapConfig {
+    fn default() -> Self {
+        let eye = DetectorConfig::default();
+        Self { detector: DetectorConfig { max_per_cell: 20, ..eye }, index: IndexConfig::default(), tile_px: 1024 }
+    }
+}
+
+/// A wafer map ready for localization.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct WaferMap {
+    width: u32,
+    height: u32,
+    pixel_size_um: f64,
+    config: MapConfig,
+    features: Vec<Corner>,
+    index: HashIndex,
+    tree: LinearQuadtree<u32>,
+}
+
+impl WaferMap {
+    /// Builds the map of one stitched image.
+    ///
+    /// ```
+    /// use waferloc::{GrayImage, MapConfig, WaferMap};
+    /// let img = GrayImage::new(64, 64, vec![0.0; 64 * 64]).unwrap();
+    /// let map = WaferMap::from_image(&img, 1.0, &MapConfig::default()).unwrap();
+    /// assert_eq!(map.features().len(), 0); // a blank map has nothing to find
+    /// ```
+    pub fn from_image(image: &GrayImage, pixel_size_um: f64, config: &MapConfig) -> Result<Self, Error> {
+        let (w, h) = (image.width(), image.height());
+        Self::from_source(w, h, pixel_size_um, config, |x0, y0, tw, th| {
+            let mut px = Vec::with_capacity(tw as usize * th as usize);
+            for y in y0..y0 + th {
+                let row = &image.pixels()[(y * w + x0) as usize..(y * w + x0 + tw) as usize];
+                px.extend_from_slice(row);
+            }
+            GrayImage::new(tw, th, px)
+        })
+    }
+
+    /// Builds the map of a `width × height` image read tile by tile through `tile(x0, y0, w, h)`,
+    /// so that maps larger than memory can be built.
+    pub fn from_source<F>(width: u32, height: u32, pixel_size_um: f64, config: &MapConfig, tile: F) -> Result<Self, Error>
+    where
+        F: FnMut(u32, u32, u32, u32) -> Result<GrayImage, FeatureError>,
+    {
+        let features = detect_corners_tiled(width, height, config.tile_px.max(64), &config.detector, tile)?;
+        Self::from_features(width, height, pixel_size_um, config, features)
+    }
+
+    /// Builds the map from corners already found (map px).
+    pub fn from_features(width: u32, height: u32, pixel_size_um: f64, config: &MapConfig, features: Vec<Corner>) -> Result<Self, Error> {
+        if width == 0 || height == 0 {
+            return Err(Error::EmptyMap);
+        }
+        if !(pixel_size_um.is_finite() && pixel_size_um > 0.0) {
+            return Err(Error::InvalidConfig { field: "pixel_size_um", value: pixel_size_um });
+        }
+        let index = HashIndex::build(&features, width as f64, height as f64, config.index.clone())?;
+        let grid = ZGrid::new(width as f64, height as f64, 64.0);
+        let tree = LinearQuadtree::new(grid, features.iter().enumerate().map(|(i, c)| ([c.x as f64, c.y as f64], i as u32)).collect());
+        Ok(Self { width, height, pixel_size_um, config: config.clone(), features, index, tree })
+    }
+
+    /// Width, px.
+    pub fn width(&self) -> u32 {
+        self.width
+    }
+
+    /// Height, px.
+    pub fn height(&self) -> u32 {
+        self.height
+    }
+
+    /// Pixel size, µm.
+    pub fn pixel_size_um(&self) -> f64 {
+        self.pixel_size_um
+    }
+
+    /// How it was built.
+    pub fn config(&self) -> &MapConfig {
+        &self.config
+    }
+
+    /// The map's corners, map px.
+    pub fn features(&self) -> &[Corner] {
+        &self.features
+    }
+
+    /// The hash index.
+    pub fn index(&self) -> &HashIndex {
+        &self.index
+    }
+
+    /// Map feature positions and bisectors under the footprint of a `field` placed by `eye_to_map`, with a
+    /// small margin.
+    pub fn points_near(&self, eye_to_map: &Similarity, field: (u32, u32)) -> (Vec<[f64; 2]>, Vec<f64>) {
+        let (w, h) = (field.0 as f64 - 0.5, field.1 as f64 - 0.5);
+        let corners = [[-0.5, -0.5], [w, -0.5], [-0.5, h], [w, h]].map(|p| eye_to_map.apply(p));
+        let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+        for c in corners {
+            x0 = x0.min(c[0]);
+            y0 = y0.min(c[1]);
+            x1 = x1.max(c[0]);
+            y1 = y1.max(c[1]);
+        }
+        self.tree
+            .query(&Region::new(x0, y0, x1, y1).grown(4.0))
+            .map(|(p, i)| (*p, self.features[*i as usize].bisector as f64))
+            .unzip()
+    }
+}

@@ -1,0 +1,508 @@
+//! `cargo xtask eval`: the main job — localization rates, errors and times on the synthetic wafer.
+
+use std::collections::BTreeMap;
+use std::fs;
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use rayon::prelude::*;
+use serde::Serialize;
+use waferloc::{GrayImage, Localization, Localizer, LocalizerConfig, MapConfig, Trace, WaferMap};
+use waferloc_synth::{EyeTruth, SynthConfig, VariationConfig, VariationKind, Wafer};
+
+use crate::{draw, progress, report};
+
+/// What an eval run does.
+pub struct EvalOptions {
+    /// Dataset seed.
+    pub seed: u64,
+    /// Eye-points in the main pass.
+    pub eyes: u64,
+    /// Map side, px.
+    pub map_size: (u32, u32),
+    /// Eye-points of each side study (plain bins, per variation); 0 skips them.
+    pub side_eyes: u64,
+    /// Eye-points of the single-threaded timing pass.
+    pub timing_eyes: u64,
+    /// Regression gate: fail when the figures fall outside these bounds.
+    pub gate: Option<Gate>,
+}
+
+/// Bounds the quick run must meet in CI.
+pub struct Gate {
+    /// Least hit rate at the default bases.
+    pub min_hit_rate: f64,
+    /// Most false alarms (on and off the map).
+    pub max_false_alarms: usize,
+    /// Largest miss rate.
+    pub max_miss_rate: f64,
+}
+
+/// The outcome of one task.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Outcome {
+    Hit,
+    FalseAlarm,
+    Miss,
+    CorrectRejection,
+}
+
+fn score(truth: &EyeTruth, answer: &Localization, eye_size: (u32, u32)) -> (Outcome, Option<f64>) {
+    let c = [(eye_size.0 as f64 - 1.0) / 2.0, (eye_size.1 as f64 - 1.0) / 2.0];
+    match (answer.found(), truth.transform) {
+        (Some(f), Some(t)) => {
+            let truth_center = [t[0] * c[0] - t[1] * c[1] + t[2], t[1] * c[0] + t[0] * c[1] + t[3]];
+            let err = (f.center[0] - truth_center[0]).hypot(f.center[1] - truth_center[1]);
+            let ta = t[1].atan2(t[0]).to_degrees();
+            let da = ((f.angle_deg - ta + 540.0).rem_euclid(360.0) - 180.0).abs();
+            let ts = t[0].hypot(t[1]);
+            let ds = (f.scale / ts - 1.0).abs();
+            if err <= 2.0 && da <= 1.0 && ds <= 0.01 {
+                (Outcome::Hit, Some(err))
+            } else {
+                (Outcome::FalseAlarm, Some(err))
+            }
+        }
+        (Some(_), None) => (Outcome::FalseAlarm, None),
+        (None, Some(_)) => (Outcome::Miss, None),
+        (None, None) => (Outcome::CorrectRejection, None),
+    }
+}
+
+/// One eye-point's record.
+struct Record {
+    truth: EyeTruth,
+    trace: Trace,
+    /// Per K: outcome and centre error.
+    outcomes: Vec<(Outcome, Option<f64>)>,
+}
+
+/// Wilson 95 % interval of `k` successes in `n`.
+pub fn wilson(k: usize, n: usize) -> (f64, f64) {
+    if n == 0 {
+        return (0.0, 1.0);
+    }
+    let (k, n, z) = (k as f64, n as f64, 1.96f64);
+    let p = k / n;
+    let d = 1.0 + z * z / n;
+    let c = p + z * z / (2.0 * n);
+    let h = z * ((p * (1.0 - p) + z * z / (4.0 * n)) / n).sqrt();
+    (((c - h) / d).max(0.0), ((c + h) / d).min(1.0))
+}
+
+fn rate(k: usize, n: usize) -> String {
+    let (lo, hi) = wilson(k, n);
+    format!("{:.2} % [{:.2}, {:.2}] ({k}/{n})", 100.0 * k as f64 / n.max(1) as f64, 100.0 * lo, 100.0 * hi)
+}
+
+fn quantile(v: &mut [f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * q).round() as usize]
+}
+
+/// Builds the map of a wafer (timed), with the given index binning.
+fn build_map(wafer: &Wafer, config: &MapConfig) -> Result<(WaferMap, f64)> {
+    let (w, h) = wafer.config().map_size;
+    let t = Instant::now();
+    let map = WaferMap::from_source(w, h, 0.5, config, |x0, y0, tw, th| GrayImage::from_u8(tw, th, &wafer.render_map(x0, y0, tw, th)))?;
+    Ok((map, t.elapsed().as_secs_f64()))
+}
+
+fn run_pass(wafer: &Wafer, localizer: &Localizer, eyes: u64, label: &str) -> Result<Vec<Record>> {
+    let bar = progress::bar(eyes, label);
+    let size = wafer.config().eye_size;
+    let out = (0..eyes)
+        .into_par_iter()
+        .map(|i| -> Result<Record> {
+            let eye = wafer.eye_point(i);
+            let img = GrayImage::from_u8(eye.width, eye.height, &eye.pixels)?;
+            let trace = localizer.trace(&img, None)?;
+            let outcomes = trace.answers.iter().map(|a| score(&eye.truth, a, size)).collect();
+            bar.inc(1);
+            Ok(Record { truth: eye.truth, trace, outcomes })
+        })
+        .collect::<Result<Vec<_>>>();
+    bar.finish_and_clear();
+    out
+}
+
+#[derive(Serialize, Default, Clone)]
+struct ByBases {
+    bases: usize,
+    hit_rate: f64,
+    false_alarm_rate: f64,
+    miss_rate: f64,
+    offmap_false_alarm_rate: f64,
+    hits: usize,
+    false_alarms: usize,
+    misses: usize,
+    locatable: usize,
+    offmap_false_alarms: usize,
+    offmap: usize,
+    unlocatable_false_alarms: usize,
+    unlocatable: usize,
+}
+
+fn tally(records: &[Record], k: usize) -> ByBases {
+    let mut t = ByBases { bases: k + 1, ..Default::default() };
+    for r in records {
+        let (o, _) = r.outcomes[k];
+        if !r.truth.present {
+            t.offmap += 1;
+            t.offmap_false_alarms += (o == Outcome::FalseAlarm) as usize;
+        } else if r.truth.locatable() {
+            t.locatable += 1;
+            match o {
+                Outcome::Hit => t.hits += 1,
+                Outcome::FalseAlarm => t.false_alarms += 1,
+                _ => t.misses += 1,
+            }
+        } else {
+            t.unlocatable += 1;
+            t.unlocatable_false_alarms += (o == Outcome::FalseAlarm) as usize;
+        }
+    }
+    let n = t.locatable.max(1) as f64;
+    t.hit_rate = t.hits as f64 / n;
+    // Every false alarm on the map counts, blank and periodic areas included.
+    t.false_alarm_rate = (t.false_alarms + t.unlocatable_false_alarms) as f64 / n;
+    t.miss_rate = t.misses as f64 / n;
+    t.offmap_false_alarm_rate = t.offmap_false_alarms as f64 / t.offmap.max(1) as f64;
+    t
+}
+
+/// Runs the evaluation and writes `target/eval/`.
+pub fn run(root: &Path, opts: &EvalOptions) -> Result<()> {
+    let out_dir = root.join("target/eval");
+    fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
+    let synth = SynthConfig { seed: opts.seed, map_size: opts.map_size, ..SynthConfig::default() };
+    let wafer = Wafer::new(synth.clone());
+    eprintln!("building the {} × {} map of seed {} ...", opts.map_size.0, opts.map_size.1, opts.seed);
+    let map_config = MapConfig::default();
+    let (map, build_s) = build_map(&wafer, &map_config)?;
+    let mem = map.index().memory_bytes();
+    let features = map.features().len();
+    eprintln!(
+        "map: {} features, {} bases, {} entries in {} bins, {:.1} MiB ({:.0} B per feature), built in {:.1} s",
+        features,
+        map.index().basis_count(),
+        map.index().entry_count(),
+        map.index().bin_count(),
+        mem.total() as f64 / (1 << 20) as f64,
+        mem.total() as f64 / features.max(1) as f64,
+        build_s
+    );
+    let config = LocalizerConfig::default();
+    let k0 = config.max_bases;
+    let localizer = Localizer::new(&map, config.clone())?;
+    let t = Instant::now();
+    let records = run_pass(&wafer, &localizer, opts.eyes, "localizing")?;
+    let pass_s = t.elapsed().as_secs_f64();
+    let by_bases: Vec<ByBases> = (0..k0).map(|k| tally(&records, k)).collect();
+    // Errors of the hits at the default bases.
+    let mut pos: Vec<f64> = Vec::new();
+    let mut ang: Vec<f64> = Vec::new();
+    let mut scl: Vec<f64> = Vec::new();
+    for r in &records {
+        if let ((Outcome::Hit, Some(e)), Some(f), Some(t)) = (r.outcomes[k0 - 1], r.trace.answers[k0 - 1].found(), r.truth.transform) {
+            pos.push(e);
+            let ta = t[1].atan2(t[0]).to_degrees();
+            ang.push(((f.angle_deg - ta + 540.0).rem_euclid(360.0) - 180.0).abs());
+            scl.push((f.scale / t[0].hypot(t[1]) - 1.0).abs());
+        }
+    }
+    let (pos_med, pos_p95) = (quantile(&mut pos, 0.5), quantile(&mut pos, 0.95));
+    let (ang_med, ang_p95) = (quantile(&mut ang, 0.5), quantile(&mut ang, 0.95));
+    let (scl_med, scl_p95) = (quantile(&mut scl, 0.5), quantile(&mut scl, 0.95));
+
+    // Time per eye-point, single-threaded, features to decision.
+    let timing = timing_pass(&wafer, &localizer, opts.timing_eyes)?;
+
+    let mut md = String::new();
+    md.push_str(&format!(
+        "# waferloc evaluation\n\nCommand: `cargo xtask eval --seed {} --eyes {}` ({}). Map {} × {} px, {} eye-points (full variation mix, {:.0} % off the map), default {} bases.\n\n",
+        opts.seed, opts.eyes, report::today(), opts.map_size.0, opts.map_size.1, opts.eyes, 100.0 * synth.negative_fraction, k0
+    ));
+    md.push_str(&format!(
+        "Map: {features} features, {} bases, {} entries, {} bins; index {:.1} MiB = {:.0} B per map feature (entries {:.1} MiB, bases {:.1} MiB, points {:.1} MiB, bins {:.1} MiB); built in {:.1} s. Main pass {:.1} s on {} threads.\n\n",
+        map.index().basis_count(),
+        map.index().entry_count(),
+        map.index().bin_count(),
+        mem.total() as f64 / 1048576.0,
+        mem.total() as f64 / features.max(1) as f64,
+        mem.entries as f64 / 1048576.0,
+        mem.bases as f64 / 1048576.0,
+        mem.points as f64 / 1048576.0,
+        mem.bins as f64 / 1048576.0,
+        build_s,
+        pass_s,
+        rayon::current_num_threads()
+    ));
+    md.push_str("## Rates by number of bases (locatable on-map eye-points; off-map apart)\n\n| bases | hit | false alarm (all on-map) | miss | false alarm off the map | false alarms over blank/periodic |\n|---|---|---|---|---|---|\n");
+    for b in &by_bases {
+        md.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} of {} |\n",
+            b.bases,
+            rate(b.hits, b.locatable),
+            rate(b.false_alarms + b.unlocatable_false_alarms, b.locatable),
+            rate(b.misses, b.locatable),
+            rate(b.offmap_false_alarms, b.offmap),
+            b.unlocatable_false_alarms,
+            b.unlocatable
+        ));
+    }
+    md.push_str(&format!(
+        "\n## Accuracy of hits ({} bases)\n\n| | median | p95 |\n|---|---|---|\n| position error (px) | {pos_med:.3} | {pos_p95:.3} |\n| angle error (°) | {ang_med:.4} | {ang_p95:.4} |\n| scale error (%) | {:.4} | {:.4} |\n\n",
+        k0,
+        100.0 * scl_med,
+        100.0 * scl_p95
+    ));
+    md.push_str(&format!(
+        "## Time per eye-point, one thread, features to decision ({} eye-points)\n\nmedian {:.2} ms, p95 {:.2} ms; of which corner detection median {:.2} ms.\n\n",
+        timing.n, timing.median_ms, timing.p95_ms, timing.features_median_ms
+    ));
+    md.push_str(&class_table(&records, k0 - 1));
+    md.push_str(&predicted_vs_observed(&records, k0 - 1));
+
+    let mut summary = serde_json::json!({
+        "tasks": records.len(),
+        "seed": opts.seed,
+        "default_bases": k0,
+        "by_bases": by_bases,
+        "position_error_px": { "median": pos_med, "p95": pos_p95 },
+        "angle_error_deg": { "median": ang_med, "p95": ang_p95 },
+        "scale_error": { "median": scl_med, "p95": scl_p95 },
+        "seconds_per_eye": { "median": timing.median_ms / 1e3, "p95": timing.p95_ms / 1e3 },
+        "index_bytes": mem.total(),
+        "index_bytes_per_feature": mem.total() as f64 / features.max(1) as f64,
+        "map_features": features,
+    });
+
+    if opts.side_eyes > 0 {
+        let (side_md, side_json) = side_studies(&wafer, &map, &map_config, opts)?;
+        md.push_str(&side_md);
+        summary["side_studies"] = side_json;
+    }
+    fs::write(out_dir.join("report.md"), &md)?;
+    fs::write(out_dir.join("summary.json"), serde_json::to_string_pretty(&summary)?)?;
+    plot_by_bases(&by_bases).save(out_dir.join("bases.png"))?;
+    gallery(&wafer, &records, k0 - 1).save(out_dir.join("failures.png"))?;
+    println!("{md}");
+    eprintln!("wrote {}", out_dir.display());
+
+    if let Some(g) = &opts.gate {
+        let fa = main.false_alarms + main.unlocatable_false_alarms + main.offmap_false_alarms;
+        let mut problems = Vec::new();
+        if main.hit_rate < g.min_hit_rate {
+            problems.push(format!("hit rate {:.4} below the floor {:.4}", main.hit_rate, g.min_hit_rate));
+        }
+        if fa > g.max_false_alarms {
+            problems.push(format!("{fa} false alarms, ceiling {}", g.max_false_alarms));
+        }
+        if main.miss_rate > g.max_miss_rate {
+            problems.push(format!("miss rate {:.4} above the ceiling {:.4}", main.miss_rate, g.max_miss_rate));
+        }
+        if !problems.is_empty() {
+            bail!("regression gate failed: {}", problems.join("; "));
+        }
+        eprintln!("regression gate passed: hit {:.4}, {fa} false alarms, miss {:.4}", main.hit_rate, main.miss_rate);
+    }
+    Ok(())
+}
+
+struct Timing {
+    n: usize,
+    median_ms: f64,
+    p95_ms: f64,
+    features_median_ms: f64,
+}
+
+fn timing_pass(wafer: &Wafer, localizer: &Localizer, n: u64) -> Result<Timing> {
+    // Eye-points are rendered first, in parallel; then timed one by one on this thread.
+    let imgs: Vec<GrayImage> = (0..n)
+        .into_par_iter()
+        .map(|i| {
+            let e = wafer.eye_point(1_000_000 + i);
+            GrayImage::from_u8(e.width, e.height, &e.pixels)
+        })
+        .collect::<Result<_, _>>()?;
+    let mut total = Vec::with_capacity(imgs.len());
+    let mut feats = Vec::with_capacity(imgs.len());
+    for img in &imgs {
+        let t = Instant::now();
+        std::hint::black_box(localizer.localize(img)?);
+        total.push(t.elapsed().as_secs_f64() * 1e3);
+        let t = Instant::now();
+        std::hint::black_box(waferloc_features::detect_corners(img, &localizer.config().detector)?);
+        feats.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok(Timing { n: imgs.len(), median_ms: quantile(&mut total, 0.5), p95_ms: quantile(&mut total, 0.95), features_median_ms: quantile(&mut feats, 0.5) })
+}
+
+fn class_table(records: &[Record], k: usize) -> String {
+    let mut by: BTreeMap<&'static str, [usize; 4]> = BTreeMap::new();
+    for r in records {
+        let name = if r.truth.present { r.truth.class.name() } else { "off-map" };
+        let e = by.entry(name).or_default();
+        match r.outcomes[k].0 {
+            Outcome::Hit => e[0] += 1,
+            Outcome::FalseAlarm => e[1] += 1,
+            Outcome::Miss => e[2] += 1,
+            Outcome::CorrectRejection => e[3] += 1,
+        }
+    }
+    let mut s = String::from("## By content class (default bases)\n\nBlank and array (purely periodic) eye-points cannot be located: their target is no false alarm.\n\n| class | eye-points | hit | false alarm | miss / not found | correct rejection |\n|---|---|---|---|---|---|\n");
+    for (name, [h, f, m, c]) in by {
+        let n = h + f + m + c;
+        s.push_str(&format!("| {name} | {n} | {h} | {f} | {m} | {c} |\n"));
+    }
+    s.push('\n');
+    s
+}
+
+fn predicted_vs_observed(records: &[Record], k: usize) -> String {
+    let predicted: f64 = records.iter().filter_map(|r| r.trace.answers[k].found()).map(|f| 10f64.powf(f.false_alarm_log10)).sum();
+    let observed = records.iter().filter(|r| r.outcomes[k].0 == Outcome::FalseAlarm).count();
+    let found = records.iter().filter(|r| r.trace.answers[k].found().is_some()).count();
+    let mut hit_nfa: Vec<f64> = Vec::new();
+    let mut fa_nfa: Vec<f64> = Vec::new();
+    for r in records {
+        if let Some(f) = r.trace.answers[k].found() {
+            if r.outcomes[k].0 == Outcome::Hit { hit_nfa.push(f.false_alarm_log10) } else { fa_nfa.push(f.false_alarm_log10) }
+        }
+    }
+    let q = |v: &mut Vec<f64>| format!("min {:.1}, median {:.1}, max {:.1}", quantile(v, 0.0), quantile(v, 0.5), quantile(v, 1.0));
+    format!(
+        "## False alarms: predicted by the test vs observed\n\nSum over the {found} answers found of the expected false alarms the test assigned: {predicted:.3e}; observed false alarms: {observed}.\nlog10 expected false alarms of hits: {}; of false alarms: {}.\n\n",
+        q(&mut hit_nfa), q(&mut fa_nfa)
+    )
+}
+
+/// Rehashed vs plain bins at the same table size, and each variation alone.
+fn side_studies(wafer: &Wafer, map: &WaferMap, map_config: &MapConfig, opts: &EvalOptions) -> Result<(String, serde_json::Value)> {
+    let n = opts.side_eyes;
+    let k = LocalizerConfig::default().max_bases - 1;
+    let mut md = String::new();
+    let mut json = serde_json::Map::new();
+    // Rehashed vs plain: same bin count, same eye-points.
+    let plain_cfg = MapConfig {
+        index: waferloc::IndexConfig { binning: waferloc::Binning::Plain, bins_a: 42, bins_b: 42, ..map_config.index.clone() },
+        ..map_config.clone()
+    };
+    let plain = WaferMap::from_features(map.width(), map.height(), map.pixel_size_um(), &plain_cfg, map.features().to_vec())?;
+    md.push_str(&format!("## Rehashed vs plain bins ({n} eye-points, {} bases)\n\n| binning | bins | hit | false alarm | miss | bins visited per eye | entries visited per eye |\n|---|---|---|---|---|---|---|\n", k + 1));
+    for (name, m) in [("rehashed (ρ, θ)", map), ("plain (u, v)", &plain)] {
+        let loc = Localizer::new(m, LocalizerConfig::default())?;
+        let recs = run_pass(wafer, &loc, n, name)?;
+        let t = tally(&recs, k);
+        let bins: u64 = recs.iter().map(|r| r.trace.stats.bins).sum();
+        let entries: u64 = recs.iter().map(|r| r.trace.stats.entries).sum();
+        md.push_str(&format!(
+            "| {name} | {} | {} | {} | {} | {:.0} | {:.0} |\n",
+            m.index().bin_count(),
+            rate(t.hits, t.locatable),
+            rate(t.false_alarms + t.unlocatable_false_alarms, t.locatable),
+            rate(t.misses, t.locatable),
+            bins as f64 / n as f64,
+            entries as f64 / n as f64
+        ));
+        json.insert(name.to_string(), serde_json::to_value(&t)?);
+    }
+    md.push_str(&format!("\n## Each variation alone ({n} eye-points each, {} bases)\n\n| variation | hit | false alarm | miss |\n|---|---|---|---|\n", k + 1));
+    let loc = Localizer::new(map, LocalizerConfig::default())?;
+    let mut settings = vec![("none".to_string(), VariationConfig::clean())];
+    settings.extend(VariationKind::ALL.iter().map(|v| (v.name().to_string(), VariationConfig::only(*v))));
+    for (name, v) in settings {
+        let w = Wafer::new(SynthConfig { variation: v, ..wafer.config().clone() });
+        let recs = run_pass(&w, &loc, n, &name)?;
+        let t = tally(&recs, k);
+        md.push_str(&format!(
+            "| {name} | {} | {} | {} |\n",
+            rate(t.hits, t.locatable),
+            rate(t.false_alarms + t.unlocatable_false_alarms, t.locatable),
+            rate(t.misses, t.locatable)
+        ));
+        json.insert(format!("variation_{name}"), serde_json::to_value(&t)?);
+    }
+    md.push('\n');
+    Ok((md, serde_json::Value::Object(json)))
+}
+
+/// The paper's Fig. 6 redrawn: hit, false-alarm and miss rates against the number of bases.
+fn plot_by_bases(by: &[ByBases]) -> image::RgbImage {
+    let (w, h) = (640u32, 400u32);
+    let mut img = image::RgbImage::from_pixel(w, h, image::Rgb([20, 20, 28]));
+    let (x0, y0, x1, y1) = (60.0, 30.0, 600.0, 350.0);
+    let n = by.len().max(2) as f64;
+    let px = |k: f64| x0 + (x1 - x0) * (k - 1.0) / (n - 1.0);
+    let py = |r: f64| y1 - (y1 - y0) * r;
+    draw::polygon(&mut img, &[[x0, y0], [x1, y0], [x1, y1], [x0, y1]], image::Rgb([120, 120, 120]));
+    for t in 0..=4 {
+        let r = t as f64 / 4.0;
+        draw::text(&mut img, 8, py(r) as i64 - 4, &format!("{:3}%", (r * 100.0) as u32), draw::WHITE, 1);
+    }
+    for (k, b) in by.iter().enumerate() {
+        draw::text(&mut img, px(k as f64 + 1.0) as i64 - 4, (y1 + 8.0) as i64, &format!("{}", b.bases), draw::WHITE, 1);
+    }
+    let series: [(&str, draw::Colour, Box<dyn Fn(&ByBases) -> f64>); 3] = [
+        ("hit", draw::GREEN, Box::new(|b: &ByBases| b.hit_rate)),
+        ("false alarm", draw::RED, Box::new(|b: &ByBases| b.false_alarm_rate)),
+        ("miss", draw::YELLOW, Box::new(|b: &ByBases| b.miss_rate)),
+    ];
+    for (si, (name, colour, f)) in series.iter().enumerate() {
+        let pts: Vec<[f64; 2]> = by.iter().enumerate().map(|(k, b)| [px(k as f64 + 1.0), py(f(b))]).collect();
+        for p in pts.windows(2) {
+            imageproc::drawing::draw_line_segment_mut(&mut img, (p[0][0] as f32, p[0][1] as f32), (p[1][0] as f32, p[1][1] as f32), *colour);
+        }
+        for p in &pts {
+            draw::cross(&mut img, *p, 3.0, *colour);
+        }
+        draw::text(&mut img, 430, 40 + 14 * si as i64, name, *colour, 1);
+    }
+    draw::text(&mut img, 200, 375, "number of bases (rates over locatable eye-points)", draw::WHITE, 1);
+    img
+}
+
+/// The worst misses and every false alarm, each with its truth (green) and answer (red).
+fn gallery(wafer: &Wafer, records: &[Record], k: usize) -> image::RgbImage {
+    let mut picks: Vec<&Record> = records.iter().filter(|r| r.outcomes[k].0 == Outcome::FalseAlarm).collect();
+    let mut misses: Vec<&Record> = records.iter().filter(|r| r.outcomes[k].0 == Outcome::Miss && r.truth.locatable()).collect();
+    misses.sort_by_key(|r| std::cmp::Reverse(r.trace.eye_features));
+    picks.extend(misses.into_iter().take(24usize.saturating_sub(picks.len()).max(8)));
+    picks.truncate(32);
+    let thumb = 200u32;
+    let cols = 4u32;
+    let rows = (picks.len() as u32).div_ceil(cols).max(1);
+    let mut img = image::RgbImage::new(cols * (thumb + 8), rows * (thumb + 40));
+    for (i, r) in picks.iter().enumerate() {
+        let eye = wafer.eye_point(r.truth.id.parse().unwrap_or(0));
+        let g = draw::resized(&draw::grey(eye.width, eye.height, &eye.pixels), thumb, thumb);
+        let (x, y) = ((i as u32 % cols) * (thumb + 8), (i as u32 / cols) * (thumb + 40) + 28);
+        image::imageops::overlay(&mut img, &draw::to_rgb(&g), x as i64, y as i64);
+        let kind = match r.outcomes[k].0 {
+            Outcome::FalseAlarm => "FALSE ALARM",
+            _ => "miss",
+        };
+        let v = &r.truth.variation;
+        draw::text(&mut img, x as i64, y as i64 - 26, &format!("{} {} {}", r.truth.id, kind, r.truth.class.name()), draw::WHITE, 1);
+        let answer = match &r.trace.answers[k] {
+            Localization::Found(f) => format!("at {:.0},{:.0} n{}", f.center[0], f.center[1], f.inliers),
+            Localization::NotFound(reason) => format!("{reason:?}").chars().take(24).collect(),
+            Localization::Ambiguous { candidates } => format!("ambiguous x{}", candidates.len()),
+        };
+        draw::text(&mut img, x as i64, y as i64 - 16, &answer, draw::YELLOW, 1);
+        draw::text(
+            &mut img,
+            x as i64,
+            y as i64 - 6,
+            &format!("f{} g{:.1}{} b{:.1} o{:.0}%", r.trace.eye_features, v.gamma, if v.inverted { "i" } else { "" }, v.blur_sigma_px, 100.0 * v.obliterated_fraction),
+            draw::CYAN,
+            1,
+        );
+    }
+    img
+}
