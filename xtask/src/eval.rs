@@ -203,6 +203,7 @@ pub fn run(root: &Path, opts: &EvalOptions) -> Result<()> {
     let records = run_pass(&wafer, &localizer, opts.eyes, "localizing")?;
     let pass_s = t.elapsed().as_secs_f64();
     let by_bases: Vec<ByBases> = (0..k0).map(|k| tally(&records, k)).collect();
+    let main = &by_bases[k0 - 1];
     // Errors of the hits at the default bases.
     let mut pos: Vec<f64> = Vec::new();
     let mut ang: Vec<f64> = Vec::new();
