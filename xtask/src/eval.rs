@@ -108,7 +108,9 @@ fn quantile(v: &mut [f64], q: f64) -> f64 {
 fn build_map(wafer: &Wafer, config: &MapConfig) -> Result<(WaferMap, f64)> {
     let (w, h) = wafer.config().map_size;
     let t = Instant::now();
-    let map = WaferMap::from_source(w, h, 0.5, config, |x0, y0, tw, th| GrayImage::from_u8(tw, th, &wafer.render_map(x0, y0, tw, th)))?;
+    let map = WaferMap::from_source(w, h, 0.5, config, |x0, y0, tw, th| {
+        GrayImage::from_u8(tw, th, &wafer.render_map(x0, y0, tw, th))
+    })?;
     Ok((map, t.elapsed().as_secs_f64()))
 }
 
@@ -209,7 +211,9 @@ pub fn run(root: &Path, opts: &EvalOptions) -> Result<()> {
     let mut ang: Vec<f64> = Vec::new();
     let mut scl: Vec<f64> = Vec::new();
     for r in &records {
-        if let ((Outcome::Hit, Some(e)), Some(f), Some(t)) = (r.outcomes[k0 - 1], r.trace.answers[k0 - 1].found(), r.truth.transform) {
+        if let ((Outcome::Hit, Some(e)), Some(f), Some(t)) =
+            (r.outcomes[k0 - 1], r.trace.answers[k0 - 1].found(), r.truth.transform)
+        {
             pos.push(e);
             let ta = t[1].atan2(t[0]).to_degrees();
             ang.push(((f.angle_deg - ta + 540.0).rem_euclid(360.0) - 180.0).abs());
@@ -341,7 +345,12 @@ fn timing_pass(wafer: &Wafer, localizer: &Localizer, n: u64) -> Result<Timing> {
         std::hint::black_box(waferloc_features::detect_corners(img, &localizer.config().detector)?);
         feats.push(t.elapsed().as_secs_f64() * 1e3);
     }
-    Ok(Timing { n: imgs.len(), median_ms: quantile(&mut total, 0.5), p95_ms: quantile(&mut total, 0.95), features_median_ms: quantile(&mut feats, 0.5) })
+    Ok(Timing {
+        n: imgs.len(),
+        median_ms: quantile(&mut total, 0.5),
+        p95_ms: quantile(&mut total, 0.95),
+        features_median_ms: quantile(&mut feats, 0.5),
+    })
 }
 
 fn class_table(records: &[Record], k: usize) -> String {
@@ -366,17 +375,24 @@ fn class_table(records: &[Record], k: usize) -> String {
 }
 
 fn predicted_vs_observed(records: &[Record], k: usize) -> String {
-    let predicted: f64 = records.iter().filter_map(|r| r.trace.answers[k].found()).map(|f| 10f64.powf(f.false_alarm_log10)).sum();
+    let predicted: f64 =
+        records.iter().filter_map(|r| r.trace.answers[k].found()).map(|f| 10f64.powf(f.false_alarm_log10)).sum();
     let observed = records.iter().filter(|r| r.outcomes[k].0 == Outcome::FalseAlarm).count();
     let found = records.iter().filter(|r| r.trace.answers[k].found().is_some()).count();
     let mut hit_nfa: Vec<f64> = Vec::new();
     let mut fa_nfa: Vec<f64> = Vec::new();
     for r in records {
         if let Some(f) = r.trace.answers[k].found() {
-            if r.outcomes[k].0 == Outcome::Hit { hit_nfa.push(f.false_alarm_log10) } else { fa_nfa.push(f.false_alarm_log10) }
+            if r.outcomes[k].0 == Outcome::Hit {
+                hit_nfa.push(f.false_alarm_log10)
+            } else {
+                fa_nfa.push(f.false_alarm_log10)
+            }
         }
     }
-    let q = |v: &mut Vec<f64>| format!("min {:.1}, median {:.1}, max {:.1}", quantile(v, 0.0), quantile(v, 0.5), quantile(v, 1.0));
+    let q = |v: &mut Vec<f64>| {
+        format!("min {:.1}, median {:.1}, max {:.1}", quantile(v, 0.0), quantile(v, 0.5), quantile(v, 1.0))
+    };
     format!(
         "## False alarms: predicted by the test vs observed\n\nSum over the {found} answers found of the expected false alarms the test assigned: {predicted:.3e}; observed false alarms: {observed}.\nlog10 expected false alarms of hits: {}; of false alarms: {}.\n\n",
         q(&mut hit_nfa), q(&mut fa_nfa)
@@ -384,17 +400,28 @@ fn predicted_vs_observed(records: &[Record], k: usize) -> String {
 }
 
 /// Rehashed vs plain bins at the same table size, and each variation alone.
-fn side_studies(wafer: &Wafer, map: &WaferMap, map_config: &MapConfig, opts: &EvalOptions) -> Result<(String, serde_json::Value)> {
+fn side_studies(
+    wafer: &Wafer,
+    map: &WaferMap,
+    map_config: &MapConfig,
+    opts: &EvalOptions,
+) -> Result<(String, serde_json::Value)> {
     let n = opts.side_eyes;
     let k = LocalizerConfig::default().max_bases - 1;
     let mut md = String::new();
     let mut json = serde_json::Map::new();
     // Rehashed vs plain: same bin count, same eye-points.
     let plain_cfg = MapConfig {
-        index: waferloc::IndexConfig { binning: waferloc::Binning::Plain, bins_a: 42, bins_b: 42, ..map_config.index.clone() },
+        index: waferloc::IndexConfig {
+            binning: waferloc::Binning::Plain,
+            bins_a: 42,
+            bins_b: 42,
+            ..map_config.index.clone()
+        },
         ..map_config.clone()
     };
-    let plain = WaferMap::from_features(map.width(), map.height(), map.pixel_size_um(), &plain_cfg, map.features().to_vec())?;
+    let plain =
+        WaferMap::from_features(map.width(), map.height(), map.pixel_size_um(), &plain_cfg, map.features().to_vec())?;
     md.push_str(&format!("## Rehashed vs plain bins ({n} eye-points, {} bases)\n\n| binning | bins | hit | false alarm | miss | bins visited per eye | entries visited per eye |\n|---|---|---|---|---|---|---|\n", k + 1));
     for (name, m) in [("rehashed (ρ, θ)", map), ("plain (u, v)", &plain)] {
         let loc = Localizer::new(m, LocalizerConfig::default())?;
@@ -449,15 +476,21 @@ fn plot_by_bases(by: &[ByBases]) -> image::RgbImage {
     for (k, b) in by.iter().enumerate() {
         draw::text(&mut img, px(k as f64 + 1.0) as i64 - 4, (y1 + 8.0) as i64, &format!("{}", b.bases), draw::WHITE, 1);
     }
-    let series: [(&str, draw::Colour, Box<dyn Fn(&ByBases) -> f64>); 3] = [
-        ("hit", draw::GREEN, Box::new(|b: &ByBases| b.hit_rate)),
-        ("false alarm", draw::RED, Box::new(|b: &ByBases| b.false_alarm_rate)),
-        ("miss", draw::YELLOW, Box::new(|b: &ByBases| b.miss_rate)),
+    type Series = (&'static str, draw::Colour, fn(&ByBases) -> f64);
+    let series: [Series; 3] = [
+        ("hit", draw::GREEN, |b| b.hit_rate),
+        ("false alarm", draw::RED, |b| b.false_alarm_rate),
+        ("miss", draw::YELLOW, |b| b.miss_rate),
     ];
     for (si, (name, colour, f)) in series.iter().enumerate() {
         let pts: Vec<[f64; 2]> = by.iter().enumerate().map(|(k, b)| [px(k as f64 + 1.0), py(f(b))]).collect();
         for p in pts.windows(2) {
-            imageproc::drawing::draw_line_segment_mut(&mut img, (p[0][0] as f32, p[0][1] as f32), (p[1][0] as f32, p[1][1] as f32), *colour);
+            imageproc::drawing::draw_line_segment_mut(
+                &mut img,
+                (p[0][0] as f32, p[0][1] as f32),
+                (p[1][0] as f32, p[1][1] as f32),
+                *colour,
+            );
         }
         for p in &pts {
             draw::cross(&mut img, *p, 3.0, *colour);
@@ -471,7 +504,8 @@ fn plot_by_bases(by: &[ByBases]) -> image::RgbImage {
 /// The worst misses and every false alarm, each with its truth (green) and answer (red).
 fn gallery(wafer: &Wafer, records: &[Record], k: usize) -> image::RgbImage {
     let mut picks: Vec<&Record> = records.iter().filter(|r| r.outcomes[k].0 == Outcome::FalseAlarm).collect();
-    let mut misses: Vec<&Record> = records.iter().filter(|r| r.outcomes[k].0 == Outcome::Miss && r.truth.locatable()).collect();
+    let mut misses: Vec<&Record> =
+        records.iter().filter(|r| r.outcomes[k].0 == Outcome::Miss && r.truth.locatable()).collect();
     misses.sort_by_key(|r| std::cmp::Reverse(r.trace.eye_features));
     picks.extend(misses.into_iter().take(24usize.saturating_sub(picks.len()).max(8)));
     picks.truncate(32);
@@ -489,7 +523,14 @@ fn gallery(wafer: &Wafer, records: &[Record], k: usize) -> image::RgbImage {
             _ => "miss",
         };
         let v = &r.truth.variation;
-        draw::text(&mut img, x as i64, y as i64 - 26, &format!("{} {} {}", r.truth.id, kind, r.truth.class.name()), draw::WHITE, 1);
+        draw::text(
+            &mut img,
+            x as i64,
+            y as i64 - 26,
+            &format!("{} {} {}", r.truth.id, kind, r.truth.class.name()),
+            draw::WHITE,
+            1,
+        );
         let answer = match &r.trace.answers[k] {
             Localization::Found(f) => format!("at {:.0},{:.0} n{}", f.center[0], f.center[1], f.inliers),
             Localization::NotFound(reason) => format!("{reason:?}").chars().take(24).collect(),
@@ -500,7 +541,14 @@ fn gallery(wafer: &Wafer, records: &[Record], k: usize) -> image::RgbImage {
             &mut img,
             x as i64,
             y as i64 - 6,
-            &format!("f{} g{:.1}{} b{:.1} o{:.0}%", r.trace.eye_features, v.gamma, if v.inverted { "i" } else { "" }, v.blur_sigma_px, 100.0 * v.obliterated_fraction),
+            &format!(
+                "f{} g{:.1}{} b{:.1} o{:.0}%",
+                r.trace.eye_features,
+                v.gamma,
+                if v.inverted { "i" } else { "" },
+                v.blur_sigma_px,
+                100.0 * v.obliterated_fraction
+            ),
             draw::CYAN,
             1,
         );

@@ -29,7 +29,8 @@ pub fn to_eye(t: [f64; 4], p: [f64; 2]) -> [f64; 2] {
 }
 
 fn measure(name: &str, variation: VariationConfig, seed: u64, eyes: u64, cfg: &DetectorConfig) -> Result<Row> {
-    let synth = SynthConfig { seed, map_size: (2048, 2048), negative_fraction: 0.0, variation, ..SynthConfig::default() };
+    let synth =
+        SynthConfig { seed, map_size: (2048, 2048), negative_fraction: 0.0, variation, ..SynthConfig::default() };
     let wafer = Wafer::new(synth);
     let per_eye: Vec<(usize, usize, Vec<f64>)> = (0..eyes)
         .into_par_iter()
@@ -71,7 +72,14 @@ fn measure(name: &str, variation: VariationConfig, seed: u64, eyes: u64, cfg: &D
     let mut errors: Vec<f64> = per_eye.into_iter().flat_map(|e| e.2).collect();
     errors.sort_by(f64::total_cmp);
     let q = |f: f64| if errors.is_empty() { f64::NAN } else { errors[((errors.len() - 1) as f64 * f) as usize] };
-    Ok(Row { name: name.to_string(), eyes: eyes as usize, map_corners, repeated, median_error_px: q(0.5), p90_error_px: q(0.9) })
+    Ok(Row {
+        name: name.to_string(),
+        eyes: eyes as usize,
+        map_corners,
+        repeated,
+        median_error_px: q(0.5),
+        p90_error_px: q(0.9),
+    })
 }
 
 fn nearest(corners: &[Corner], p: [f64; 2]) -> f64 {
@@ -81,8 +89,10 @@ fn nearest(corners: &[Corner], p: [f64; 2]) -> f64 {
 /// Median single-thread time of one 256 × 256 detection, in ms.
 fn time_per_eye(cfg: &DetectorConfig) -> Result<f64> {
     let wafer = Wafer::new(SynthConfig { map_size: (2048, 2048), ..SynthConfig::default() });
-    let imgs: Vec<GrayImage> =
-        (0..40).map(|i| wafer.eye_point(i)).map(|e| GrayImage::from_u8(e.width, e.height, &e.pixels)).collect::<Result<_, _>>()?;
+    let imgs: Vec<GrayImage> = (0..40)
+        .map(|i| wafer.eye_point(i))
+        .map(|e| GrayImage::from_u8(e.width, e.height, &e.pixels))
+        .collect::<Result<_, _>>()?;
     let mut times = Vec::new();
     for _ in 0..3 {
         for img in &imgs {
@@ -143,7 +153,8 @@ pub fn run(root: &Path, seed: u64, eyes: u64) -> Result<()> {
 /// into it (yellow), for looking at what the detector does.
 pub fn picture(out: &Path, seed: u64, index: u64, variation: VariationConfig) -> Result<()> {
     let cfg = DetectorConfig::default();
-    let synth = SynthConfig { seed, map_size: (2048, 2048), negative_fraction: 0.0, variation, ..SynthConfig::default() };
+    let synth =
+        SynthConfig { seed, map_size: (2048, 2048), negative_fraction: 0.0, variation, ..SynthConfig::default() };
     let wafer = Wafer::new(synth);
     let eye = wafer.eye_point(index);
     let t = eye.truth.transform.unwrap_or([1.0, 0.0, 0.0, 0.0]);
@@ -157,7 +168,8 @@ pub fn picture(out: &Path, seed: u64, index: u64, variation: VariationConfig) ->
     let eye_img = GrayImage::from_u8(eye.width, eye.height, &eye.pixels)?;
     let eye_corners = detect_corners(&eye_img, &cfg)?;
     let k = 3u32;
-    let big = crate::draw::resized(&crate::draw::grey(eye.width, eye.height, &eye.pixels), eye.width * k, eye.height * k);
+    let big =
+        crate::draw::resized(&crate::draw::grey(eye.width, eye.height, &eye.pixels), eye.width * k, eye.height * k);
     let mut rgb = crate::draw::to_rgb(&big);
     let kf = k as f64;
     for c in &map_corners {
@@ -166,7 +178,11 @@ pub fn picture(out: &Path, seed: u64, index: u64, variation: VariationConfig) ->
     }
     for c in &eye_corners {
         let p = [(c.x as f64 + 0.5) * kf - 0.5, (c.y as f64 + 0.5) * kf - 0.5];
-        crate::draw::polygon(&mut rgb, &[[p[0] - 3.0, p[1] - 3.0], [p[0] + 3.0, p[1] - 3.0], [p[0] + 3.0, p[1] + 3.0], [p[0] - 3.0, p[1] + 3.0]], crate::draw::CYAN);
+        crate::draw::polygon(
+            &mut rgb,
+            &[[p[0] - 3.0, p[1] - 3.0], [p[0] + 3.0, p[1] - 3.0], [p[0] + 3.0, p[1] + 3.0], [p[0] - 3.0, p[1] + 3.0]],
+            crate::draw::CYAN,
+        );
     }
     eprintln!("{} eye corners, {} map corners", eye_corners.len(), map_corners.len());
     rgb.save(out)?;

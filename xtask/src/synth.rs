@@ -55,7 +55,14 @@ pub fn contact_sheet(wafer: &Wafer, map: &GrayImage, n: u64) -> RgbImage {
     let rows = (n as u32).div_ceil(cols).max(1);
     let mut sheet = RgbImage::new(sw + 16 + cols * (thumb + 8), sh.max(rows * (thumb + 24) + 24));
     image::imageops::overlay(&mut sheet, &draw::to_rgb(&draw::resized(map, sw, sh)), 0, 0);
-    draw::text(&mut sheet, 4, 4, &format!("map {}x{} seed {}", map.width(), map.height(), wafer.config().seed), draw::WHITE, 2);
+    draw::text(
+        &mut sheet,
+        4,
+        4,
+        &format!("map {}x{} seed {}", map.width(), map.height(), wafer.config().seed),
+        draw::WHITE,
+        2,
+    );
     let eyes: Vec<EyePoint> = (0..n).map(|i| wafer.eye_point(i)).collect();
     for (i, eye) in eyes.iter().enumerate() {
         let t = &eye.truth;
@@ -64,7 +71,15 @@ pub fn contact_sheet(wafer: &Wafer, map: &GrayImage, n: u64) -> RgbImage {
         let img = draw::grey(eye.width, eye.height, &eye.pixels);
         image::imageops::overlay(&mut sheet, &draw::to_rgb(&draw::resized(&img, thumb, thumb)), x as i64, y as i64);
         let v = &t.variation;
-        let label = format!("{} {} {:.0}d x{:.2} g{:.1}{}", t.id, t.class.name(), v.angle_deg, v.scale, v.gamma, if v.inverted { " inv" } else { "" });
+        let label = format!(
+            "{} {} {:.0}d x{:.2} g{:.1}{}",
+            t.id,
+            t.class.name(),
+            v.angle_deg,
+            v.scale,
+            v.gamma,
+            if v.inverted { " inv" } else { "" }
+        );
         draw::text(&mut sheet, x as i64, y as i64 - 12, &label, if t.present { draw::GREEN } else { draw::RED }, 1);
         if let Some(tr) = t.transform {
             let outline = draw::pose_outline(tr, eye.width, eye.height, k);

@@ -81,7 +81,10 @@ impl DetectorConfig {
         positive("integration_sigma_px", self.integration_sigma_px)?;
         positive("min_strength", self.min_strength)?;
         if !(self.noise_floor_factor.is_finite() && self.noise_floor_factor >= 0.0) {
-            return Err(FeatureError::InvalidConfig { field: "noise_floor_factor", value: self.noise_floor_factor as f64 });
+            return Err(FeatureError::InvalidConfig {
+                field: "noise_floor_factor",
+                value: self.noise_floor_factor as f64,
+            });
         }
         if self.cell_px == 0 {
             return Err(FeatureError::InvalidConfig { field: "cell_px", value: 0.0 });
@@ -207,7 +210,12 @@ pub fn detect_corners(img: &GrayImage, cfg: &DetectorConfig) -> Result<Vec<Corne
 }
 
 /// Keeps at most `max_per_cell` strongest peaks in each cell of the grid.
-fn cap_per_cell(mut peaks: Vec<(usize, usize, f32)>, w: usize, h: usize, cfg: &DetectorConfig) -> Vec<(usize, usize, f32)> {
+fn cap_per_cell(
+    mut peaks: Vec<(usize, usize, f32)>,
+    w: usize,
+    h: usize,
+    cfg: &DetectorConfig,
+) -> Vec<(usize, usize, f32)> {
     let c = cfg.cell_px as usize;
     let (nx, ny) = (w.div_ceil(c), h.div_ceil(c));
     let mut count = vec![0usize; nx * ny];

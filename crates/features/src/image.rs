@@ -154,7 +154,8 @@ mod tests {
         let src: Vec<f32> = (0..w * h).map(|i| (i * 7 % 11) as f32).collect();
         let m = box_mean(&src, w, h, 1);
         let (x, y) = (3, 2);
-        let brute: f32 = (1..4).flat_map(|yy| (2..5).map(move |xx| (xx, yy))).map(|(xx, yy)| src[yy * w + xx]).sum::<f32>() / 9.0;
+        let brute: f32 =
+            (1..4).flat_map(|yy| (2..5).map(move |xx| (xx, yy))).map(|(xx, yy)| src[yy * w + xx]).sum::<f32>() / 9.0;
         assert!((m[y * w + x] - brute).abs() < 1e-5);
     }
 }

@@ -23,7 +23,11 @@ where
     cfg.validate()?;
     let cell = cfg.cell_px.max(1);
     let core = tile_px.div_ceil(cell).max(1) * cell;
-    let margin = cfg.border_px + 4 * (cfg.integration_sigma_px.ceil() as u32) + cfg.nms_radius_px + cfg.normalization_radius_px + 4;
+    let margin = cfg.border_px
+        + 4 * (cfg.integration_sigma_px.ceil() as u32)
+        + cfg.nms_radius_px
+        + cfg.normalization_radius_px
+        + 4;
     let mut out = Vec::new();
     let mut y0 = 0;
     while y0 < height {

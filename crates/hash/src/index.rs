@@ -4,8 +4,12 @@ use serde::{Deserialize, Serialize};
 use waferloc_features::Corner;
 use waferloc_quadtree::{Region, ZGrid};
 
-use crate::key::{orientation_key, voting_sigma, wrap_quarter, BasisFrame, Binning, KeySpace};
+use crate::key::{corner_class, orientation_key, voting_sigma, wrap_quarter, BasisFrame, Binning, KeySpace};
 use crate::HashError;
+
+/// Bases whose orientation key is within 5° of ±45° are not stored: there the nearest layout
+/// axis to the basis, which corner classes count from, is ill-defined.
+const FAR_FROM_AXES: f64 = 40.0 * std::f64::consts::PI / 180.0;
 
 /// Index parameters. Lengths in map px unless named otherwise.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -32,6 +36,11 @@ pub struct IndexConfig {
     pub bins_phi: u32,
     /// Cell of the quadtree that orders the entries of each bin, px. Default 64.
     pub quadtree_cell_px: f64,
+    /// Key each point also by its corner's direction class ([`key::corner_class`]), which
+    /// splits every bin five ways. Default true.
+    ///
+    /// [`key::corner_class`]: crate::key::corner_class
+    pub corner_classes: bool,
 }
 
 impl Default for IndexConfig {
@@ -47,6 +56,7 @@ impl Default for IndexConfig {
             bins_b: 128,
             bins_phi: 60,
             quadtree_cell_px: 64.0,
+            corner_classes: true,
         }
     }
 }
@@ -79,7 +89,7 @@ impl IndexConfig {
                 return bad(f, v as f64);
             }
         }
-        if (self.bins_a as u64 * self.bins_b as u64 * self.bins_phi as u64) > (1 << 28) {
+        if (self.bins_a as u64 * self.bins_b as u64 * self.bins_phi as u64 * 5) > (1 << 28) {
             return bad("bins_a", self.bins_a as f64);
         }
         if !(self.quadtree_cell_px.is_finite() && self.quadtree_cell_px >= 1.0) {
@@ -104,6 +114,7 @@ impl IndexConfig {
             bins_a: self.bins_a,
             bins_b: self.bins_b,
             bins_phi: self.bins_phi,
+            corner_classes: if self.corner_classes { 5 } else { 1 },
         }
     }
 }
@@ -129,6 +140,7 @@ pub struct HashIndex {
     grid: ZGrid,
     points: Vec<[f32; 2]>,
     orientations: Vec<f32>,
+    bisectors: Vec<f32>,
     bases: Vec<Basis>,
     basis_zkey: Vec<u32>,
     bin_start: Vec<u32>,
@@ -257,6 +269,7 @@ impl HashIndex {
         let grid = ZGrid::new(width, height, config.quadtree_cell_px);
         let points: Vec<[f32; 2]> = features.iter().map(|c| [c.x, c.y]).collect();
         let orientations: Vec<f32> = features.iter().map(|c| c.orientation).collect();
+        let bisectors: Vec<f32> = features.iter().map(|c| c.bisector).collect();
         let buckets = Buckets::new(&points, config.basis_max_px);
         let (lo2, hi2) = (config.basis_min_px.powi(2), config.basis_max_px.powi(2));
         let excl = config.axis_exclusion_deg.to_radians();
@@ -274,7 +287,7 @@ impl HashIndex {
                 }
                 let Some(f) = BasisFrame::new(p64(*p), p64(q)) else { return };
                 let phi = orientation_key(orientations[i] as f64, orientations[j as usize] as f64, f.angle);
-                if phi.abs() < excl {
+                if phi.abs() < excl || phi.abs() > FAR_FROM_AXES {
                     return;
                 }
                 bases.push((grid.key(f.midpoint()), Basis { p1: i as u32, p2: j }));
@@ -292,14 +305,19 @@ impl HashIndex {
             for (id, b) in bases.iter().enumerate() {
                 let (p1, p2) = (p64(points[b.p1 as usize]), p64(points[b.p2 as usize]));
                 let Some(frame) = BasisFrame::new(p1, p2) else { continue };
-                let phi = orientation_key(orientations[b.p1 as usize] as f64, orientations[b.p2 as usize] as f64, frame.angle);
+                let phi = orientation_key(
+                    orientations[b.p1 as usize] as f64,
+                    orientations[b.p2 as usize] as f64,
+                    frame.angle,
+                );
                 let r = config.neighbourhood * frame.length;
                 buckets.near(frame.midpoint(), r, |k| {
                     if k == b.p1 || k == b.p2 {
                         return;
                     }
                     if let Some(bin) = keys.bin(frame.coords(p64(points[k as usize])), phi) {
-                        f(bin, id as u32);
+                        let class = corner_class(bisectors[k as usize] as f64, frame.angle, phi);
+                        f(keys.with_class(bin, class), id as u32);
                     }
                 });
             }
@@ -321,7 +339,7 @@ impl HashIndex {
             entries[fill[bin as usize] as usize] = id;
             fill[bin as usize] += 1;
         });
-        Ok(Self { config, keys, grid, points, orientations, bases, basis_zkey, bin_start, entries })
+        Ok(Self { config, keys, grid, points, orientations, bisectors, bases, basis_zkey, bin_start, entries })
     }
 
     /// The configuration it was built with.
@@ -368,11 +386,7 @@ impl HashIndex {
     /// The basis-id runs of the bases whose midpoints lie in `region` (map px), as half-open
     /// ranges: the quadtree's answer, computed once per query.
     pub fn region_filter(&self, region: &Region) -> Vec<std::ops::Range<u32>> {
-        self.grid
-            .ranges(region)
-            .index_ranges(&self.basis_zkey)
-            .map(|r| r.start as u32..r.end as u32)
-            .collect()
+        self.grid.ranges(region).index_ranges(&self.basis_zkey).map(|r| r.start as u32..r.end as u32).collect()
     }
 
     /// Votes with one eye-point basis `(e1, e2)` (indices into `eye`, eye px) for the stored
@@ -409,9 +423,12 @@ impl HashIndex {
             }
             let w = frame.coords(qp);
             let r = cfg.voting_k * voting_sigma(w, cfg.feature_sigma_px, frame.length);
+            let class = corner_class(q.bisector as f64, frame.angle, phi);
             let start = ids.len();
             stats.bins += self.keys.for_each_bin_near(w, r, phi, dphi, |bin| {
-                let run = &self.entries[self.bin_start[bin as usize] as usize..self.bin_start[bin as usize + 1] as usize];
+                let bin = self.keys.with_class(bin, class);
+                let run =
+                    &self.entries[self.bin_start[bin as usize] as usize..self.bin_start[bin as usize + 1] as usize];
                 match filter {
                     None => ids.extend_from_slice(run),
                     Some(ranges) => {
@@ -463,7 +480,9 @@ impl HashIndex {
         let (Some(c1), Some(c2)) = (eye.get(e1), eye.get(e2)) else { return false };
         let Some(frame) = BasisFrame::new([c1.x as f64, c1.y as f64], [c2.x as f64, c2.y as f64]) else { return false };
         let phi = orientation_key(c1.orientation as f64, c2.orientation as f64, frame.angle);
-        wrap_quarter(phi).abs() >= (self.config.axis_exclusion_deg + cfg.orientation_tolerance_deg).to_radians()
+        let margin = cfg.orientation_tolerance_deg.to_radians();
+        let phi = wrap_quarter(phi).abs();
+        phi >= self.config.axis_exclusion_deg.to_radians() + margin && phi <= FAR_FROM_AXES - margin
     }
 
     /// The feature orientations, radians mod 90°.

@@ -44,7 +44,7 @@ impl BasisFrame {
     pub fn new(p1: [f64; 2], p2: [f64; 2]) -> Option<Self> {
         let (dx, dy) = (p2[0] - p1[0], p2[1] - p1[1]);
         let l2 = dx * dx + dy * dy;
-        if !(l2 > 1e-12) {
+        if l2.is_nan() || l2 <= 1e-12 {
             return None;
         }
         Some(Self { origin: p1, rot: [dx / l2, dy / l2], length: l2.sqrt(), angle: dy.atan2(dx) })
@@ -99,6 +99,20 @@ pub struct KeySpace {
     pub bins_b: u32,
     /// Bins of the orientation key over 90°.
     pub bins_phi: u32,
+    /// Classes of corner direction per point ([`corner_class`]): 5, or 1 to ignore directions.
+    pub corner_classes: u32,
+}
+
+/// The direction class of a corner under a basis of direction `angle` and orientation key `phi`:
+/// which quadrant, counted from the layout axis nearest the basis direction (`angle + phi`), its
+/// bisector points into (0–3), or 4 when it has no direction. Invariant under similarities and
+/// polarity; for Manhattan L-corners the bisector sits mid-quadrant, 45° from either boundary.
+pub fn corner_class(bisector: f64, angle: f64, phi: f64) -> u32 {
+    if !bisector.is_finite() {
+        return 4;
+    }
+    let q = std::f64::consts::FRAC_PI_2;
+    (((bisector - angle - phi).rem_euclid(std::f64::consts::TAU) / q).floor() as u32).min(3)
 }
 
 /// `ρ(s)` of the equal-area remap.
@@ -109,7 +123,14 @@ pub fn rho(s: f64) -> f64 {
 impl KeySpace {
     /// Total number of bins.
     pub fn len(&self) -> usize {
-        self.bins_a as usize * self.bins_b as usize * self.bins_phi as usize
+        self.bins_a as usize * self.bins_b as usize * self.bins_phi as usize * self.corner_classes.max(1) as usize
+    }
+
+    /// The bin of class `class` within the geometric bin `bin` (from [`KeySpace::bin`] or
+    /// [`KeySpace::for_each_bin_near`]).
+    pub fn with_class(&self, bin: u32, class: u32) -> u32 {
+        let c = self.corner_classes.max(1);
+        bin * c + class.min(c - 1)
     }
 
     /// True when the space has no bins.
@@ -229,6 +250,53 @@ pub fn voting_sigma(w: [f64; 2], sigma_px: f64, length_px: f64) -> f64 {
 mod tests {
     use super::*;
     use proptest::prelude::*;
+    use rand::{Rng, SeedableRng};
+
+    /// Monte-Carlo check of the error model and of the equal-area remap (docs/REHASHING.md):
+    /// perturb the three points with isotropic Gaussian noise, and compare the spread of `w` with
+    /// `(2σ²/L²)(e² + s²)` per axis, and the area of the spread in `(ρ, θ)` across `s`.
+    #[test]
+    fn monte_carlo_error_model_and_equal_areas() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(42);
+        let (sigma, l) = (0.3, 50.0);
+        let mut areas = Vec::new();
+        for &(s, t) in &[(0.15, 0.3), (0.4, 2.0), (0.7, -1.0), (1.0, 2.8)] {
+            let w0 = [0.5 + s * f64::cos(t), s * f64::sin(t)];
+            let (p1, p2) = ([0.0, 0.0], [l, 0.0]);
+            let q = [w0[0] * l, w0[1] * l];
+            let n = 40_000;
+            let mut gauss = || {
+                let (u1, u2): (f64, f64) = (rng.random::<f64>().max(1e-300), rng.random());
+                sigma * (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+            };
+            let mut ws = Vec::with_capacity(n);
+            for _ in 0..n {
+                let j = |p: [f64; 2], g: &mut dyn FnMut() -> f64| [p[0] + g(), p[1] + g()];
+                let f = BasisFrame::new(j(p1, &mut gauss), j(p2, &mut gauss)).unwrap();
+                ws.push(f.coords(j(q, &mut gauss)));
+            }
+            let var = |k: usize| {
+                let m = ws.iter().map(|w| w[k]).sum::<f64>() / n as f64;
+                ws.iter().map(|w| (w[k] - m).powi(2)).sum::<f64>() / n as f64
+            };
+            let predicted = 2.0 * sigma * sigma / (l * l) * (E2 + s * s);
+            for k in 0..2 {
+                assert!((var(k) / predicted - 1.0).abs() < 0.06, "s={s}: var {} vs {predicted}", var(k));
+            }
+            // The spread's area in (ρ, θ): sqrt(det cov).
+            let rt: Vec<[f64; 2]> =
+                ws.iter().map(|w| [rho((w[0] - 0.5).hypot(w[1])), w[1].atan2(w[0] - 0.5)]).collect();
+            let mean = |k: usize| rt.iter().map(|p| p[k]).sum::<f64>() / n as f64;
+            let (m0, m1) = (mean(0), mean(1));
+            let c = |a: usize, b: usize, ma: f64, mb: f64| {
+                rt.iter().map(|p| (p[a] - ma) * (p[b] - mb)).sum::<f64>() / n as f64
+            };
+            let det = c(0, 0, m0, m0) * c(1, 1, m1, m1) - c(0, 1, m0, m1).powi(2);
+            areas.push(det.sqrt());
+        }
+        let (lo, hi) = areas.iter().fold((f64::MAX, 0.0f64), |(a, b), &v| (a.min(v), b.max(v)));
+        assert!(hi / lo < 1.15, "voting-region areas in (ρ, θ) differ: {areas:?}");
+    }
 
     fn apply(t: [f64; 4], p: [f64; 2]) -> [f64; 2] {
         [t[0] * p[0] - t[1] * p[1] + t[2], t[1] * p[0] + t[0] * p[1] + t[3]]
@@ -238,9 +306,9 @@ mod tests {
         /// Hash keys are unchanged under any similarity (BRIEF §2.2).
         #[test]
         fn keys_are_similarity_invariant(
-            p1 in (0.0..500.0f64, 0.0..500.0f64), d in (20.0..80.0f64, 0.0..6.28f64),
+            p1 in (0.0..500.0f64, 0.0..500.0f64), d in (20.0..80.0f64, 0.0..std::f64::consts::TAU),
             q in (-0.4..1.4f64, -0.9..0.9f64), o1 in -0.78..0.78f64, o2 in -0.78..0.78f64,
-            angle in 0.0..6.28f64, scale in 0.5..2.0f64, tx in -1e3..1e3f64, ty in -1e3..1e3f64,
+            angle in 0.0..std::f64::consts::TAU, scale in 0.5..2.0f64, tx in -1e3..1e3f64, ty in -1e3..1e3f64,
         ) {
             let p1 = [p1.0, p1.1];
             let p2 = [p1[0] + d.0 * d.1.cos(), p1[1] + d.0 * d.1.sin()];
@@ -258,7 +326,7 @@ mod tests {
             let phi2 = orientation_key(o1 + angle, o2 + angle, g.angle);
             prop_assert!(wrap_quarter(phi - phi2).abs() < 1e-9);
             for binning in [Binning::Rehashed, Binning::Plain] {
-                let ks = KeySpace { binning, radius: 1.0, bins_a: 16, bins_b: 64, bins_phi: 30 };
+                let ks = KeySpace { binning, radius: 1.0, bins_a: 16, bins_b: 64, bins_phi: 30, corner_classes: 1 };
                 // Away from bin edges the bins agree exactly; near them, a hair of rounding may
                 // differ, so compare the continuous key and require the bins to match when the
                 // key is not within 1e-6 of an edge.
@@ -278,7 +346,7 @@ mod tests {
         fn voting_region_covers_its_points(u in -0.4..1.4f64, v in -0.9..0.9f64, r in 0.001..0.2f64,
                                            a in 0.0..6.3f64, frac in 0.0..1.0f64, phi in -0.78..0.78f64) {
             for binning in [Binning::Rehashed, Binning::Plain] {
-                let ks = KeySpace { binning, radius: 1.0, bins_a: 16, bins_b: 64, bins_phi: 30 };
+                let ks = KeySpace { binning, radius: 1.0, bins_a: 16, bins_b: 64, bins_phi: 30, corner_classes: 1 };
                 let q = [u + r * frac * a.cos(), v + r * frac * a.sin()];
                 if let Some(target) = ks.bin(q, phi) {
                     let mut seen = false;

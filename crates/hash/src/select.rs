@@ -10,7 +10,13 @@ use crate::index::{HashIndex, VoteConfig};
 /// its orientation key is not axis-aligned, and its neighbourhood lies mostly inside the field.
 /// Qualifying pairs of the strongest corners are taken in order of their strength ranks, each
 /// corner in at most one basis, so that one bad corner spoils at most one basis.
-pub fn select_bases(index: &HashIndex, eye: &[Corner], field: (u32, u32), n: usize, vote: &VoteConfig) -> Vec<(usize, usize)> {
+pub fn select_bases(
+    index: &HashIndex,
+    eye: &[Corner],
+    field: (u32, u32),
+    n: usize,
+    vote: &VoteConfig,
+) -> Vec<(usize, usize)> {
     let Some([lo, hi]) = index.config().eye_basis_range() else { return Vec::new() };
     let (lo, hi) = (lo * 1.01, hi * 0.99);
     let mut order: Vec<usize> = (0..eye.len()).collect();

@@ -257,10 +257,7 @@ impl Layout {
         if !self.die_core(dx, dy).contains(x, y) {
             return ContentClass::Scribe;
         }
-        self.regions(dx, dy)
-            .into_iter()
-            .find(|r| r.bbox.contains(x, y))
-            .map_or(ContentClass::Blank, |r| r.class)
+        self.regions(dx, dy).into_iter().find(|r| r.bbox.contains(x, y)).map_or(ContentClass::Blank, |r| r.class)
     }
 
     /// Every rectangle that meets `bbox`.

@@ -152,7 +152,8 @@ impl Wafer {
     pub fn render_map(&self, x0: u32, y0: u32, w: u32, h: u32) -> Vec<u8> {
         let pose = Pose::translation(x0 as f64, y0 as f64);
         let rects = self.layout.rects_in(&pose.footprint(w, h).grown(8.0));
-        let img = render::render(&rects, &pose, (w, h), &self.config.optics, &GeometryChange::default(), self.config.seed);
+        let img =
+            render::render(&rects, &pose, (w, h), &self.config.optics, &GeometryChange::default(), self.config.seed);
         let (mw, mh) = (self.config.map_size.0 as f64, self.config.map_size.1 as f64);
         let noise_seed = sub_seed(self.config.seed, &[21]);
         let amp = self.config.map_illumination;
@@ -217,7 +218,8 @@ impl Wafer {
         let cfg = &self.config;
         let layout = if truth.present { &self.layout } else { &self.elsewhere };
         let rects = layout.rects_in(&pose.footprint(cfg.eye_size.0, cfg.eye_size.1).grown(8.0));
-        let mut img = render::render(&rects, &pose, cfg.eye_size, &cfg.optics, &truth.variation.process, layout_seed(layout));
+        let mut img =
+            render::render(&rects, &pose, cfg.eye_size, &cfg.optics, &truth.variation.process, layout_seed(layout));
         let mut rng = ChaCha8Rng::seed_from_u64(sub_seed(cfg.seed, &[101, index]));
         let pixels =
             variation::apply_image_variation(&cfg.variation, &mut truth.variation, &mut img, cfg.eye_size, &mut rng);

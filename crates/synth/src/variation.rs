@@ -260,15 +260,14 @@ pub(crate) fn apply_image_variation(
     if cfg.has(VariationKind::Blur) {
         v.blur_sigma_px = uniform(rng, cfg.blur_sigma_px);
         if v.blur_sigma_px > 0.05 {
-            let buf: ImageBuffer<Luma<f32>, Vec<f32>> = ImageBuffer::from_raw(width, height, img.to_vec())
-                .unwrap_or_else(|| ImageBuffer::new(width, height));
+            let buf: ImageBuffer<Luma<f32>, Vec<f32>> =
+                ImageBuffer::from_raw(width, height, img.to_vec()).unwrap_or_else(|| ImageBuffer::new(width, height));
             let blurred = imageproc::filter::gaussian_blur_f32(&buf, v.blur_sigma_px as f32);
             img.copy_from_slice(blurred.as_raw());
         }
     }
     // 8. Noise.
-    v.noise_sigma =
-        if cfg.has(VariationKind::Noise) { uniform(rng, cfg.noise_sigma) } else { cfg.base_noise_sigma };
+    v.noise_sigma = if cfg.has(VariationKind::Noise) { uniform(rng, cfg.noise_sigma) } else { cfg.base_noise_sigma };
     for p in img.iter_mut() {
         let n: f64 = StandardNormal.sample(rng);
         *p += (n * v.noise_sigma) as f32;

@@ -64,11 +64,8 @@ impl EyeFeatures {
     /// # Runtime
     /// O(n log n).
     pub fn new(points: Vec<[f64; 2]>, field: (u32, u32)) -> Result<Self, VerifyError> {
-        let verts: Vec<Vertex> = points
-            .iter()
-            .enumerate()
-            .map(|(i, p)| Vertex { p: Point2::new(p[0], p[1]), id: i as u32 })
-            .collect();
+        let verts: Vec<Vertex> =
+            points.iter().enumerate().map(|(i, p)| Vertex { p: Point2::new(p[0], p[1]), id: i as u32 }).collect();
         let tri = DelaunayTriangulation::bulk_load(verts).map_err(|_| VerifyError::BadPoint)?;
         Ok(Self { points, directions: Vec::new(), tri, field })
     }
@@ -178,7 +175,8 @@ pub fn chance_log10(k: usize, m: usize, p: f64) -> f64 {
     if p >= 1.0 {
         return 0.0;
     }
-    let ln_choose = |n: usize, r: usize| ln_gamma(n as f64 + 1.0) - ln_gamma(r as f64 + 1.0) - ln_gamma((n - r) as f64 + 1.0);
+    let ln_choose =
+        |n: usize, r: usize| ln_gamma(n as f64 + 1.0) - ln_gamma(r as f64 + 1.0) - ln_gamma((n - r) as f64 + 1.0);
     let (lp, lq) = (p.ln(), (-p).ln_1p());
     // Sum the tail from k upwards with log-sum-exp; terms fall off fast when k > m·p.
     let terms: Vec<f64> = (k..=m).map(|j| ln_choose(m, j) + j as f64 * lp + (m - j) as f64 * lq).collect();
@@ -247,7 +245,8 @@ impl Gate<'_> {
         if !(e.is_finite() && m.is_finite()) {
             return true;
         }
-        let d = (m + self.rotation - e + 3.0 * std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+        let d = (m + self.rotation - e + 3.0 * std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+            - std::f64::consts::PI;
         d.abs() <= self.tolerance
     }
 }
@@ -275,11 +274,21 @@ fn correspond(eye: &EyeFeatures, projected: &[(u32, [f64; 2])], tol: f64, gate: 
 ///
 /// # Runtime
 /// O(m log n + R·c) for m map points, n eye features, R RANSAC iterations over c matches.
-pub fn verify(eye: &EyeFeatures, map: MapPoints, initial: &Similarity, cfg: &VerifyConfig, seed: u64) -> Option<Hypothesis> {
+pub fn verify(
+    eye: &EyeFeatures,
+    map: MapPoints,
+    initial: &Similarity,
+    cfg: &VerifyConfig,
+    seed: u64,
+) -> Option<Hypothesis> {
     let field = eye.field;
     let dirs = map.directions;
     let map = map.points;
-    let gate = |t: &Similarity| Gate { map_dirs: dirs, rotation: t.b.atan2(t.a), tolerance: cfg.direction_tolerance_deg.to_radians() };
+    let gate = |t: &Similarity| Gate {
+        map_dirs: dirs,
+        rotation: t.b.atan2(t.a),
+        tolerance: cfg.direction_tolerance_deg.to_radians(),
+    };
     let to_eye = initial.inverse()?;
     let projected = project(map, &to_eye, field, cfg.border_px);
     let matches = correspond(eye, &projected, cfg.search_tolerance_px, &gate(&to_eye));
@@ -308,8 +317,12 @@ pub fn verify(eye: &EyeFeatures, map: MapPoints, initial: &Similarity, cfg: &Ver
             continue;
         }
         let (a, b) = (matches[i], matches[j]);
-        let Some(t) = Similarity::from_pairs(map[a.1 as usize], map[b.1 as usize], eye.points[a.0 as usize], eye.points[b.0 as usize])
-        else {
+        let Some(t) = Similarity::from_pairs(
+            map[a.1 as usize],
+            map[b.1 as usize],
+            eye.points[a.0 as usize],
+            eye.points[b.0 as usize],
+        ) else {
             continue;
         };
         // Poses far from the basis's are not this candidate.
@@ -411,7 +424,8 @@ mod tests {
         let eye = EyeFeatures::new(lcg_points(120, 7, 256.0), (256, 256)).unwrap();
         let map = lcg_points(300, 8, 400.0);
         let start = Similarity { tx: 50.0, ty: 50.0, ..Similarity::IDENTITY };
-        if let Some(h) = verify(&eye, MapPoints { points: &map, directions: &[] }, &start, &VerifyConfig::default(), 1) {
+        if let Some(h) = verify(&eye, MapPoints { points: &map, directions: &[] }, &start, &VerifyConfig::default(), 1)
+        {
             assert!(h.chance_log10 > -3.0, "{h:?}");
         }
     }

@@ -47,7 +47,7 @@ impl Similarity {
     /// The inverse; `None` for a degenerate (zero-scale) transform.
     pub fn inverse(&self) -> Option<Self> {
         let s2 = self.a * self.a + self.b * self.b;
-        if !(s2 > 1e-24) || !s2.is_finite() {
+        if !s2.is_finite() || s2 <= 1e-24 {
             return None;
         }
         let (a, b) = (self.a / s2, -self.b / s2);
@@ -65,7 +65,7 @@ impl Similarity {
         let (dx, dy) = (p2[0] - p1[0], p2[1] - p1[1]);
         let (ex, ey) = (q2[0] - q1[0], q2[1] - q1[1]);
         let d2 = dx * dx + dy * dy;
-        if !(d2 > 1e-18) {
+        if d2.is_nan() || d2 <= 1e-18 {
             return None;
         }
         // (a + ib)(dx + i dy) = ex + i ey.
@@ -101,7 +101,7 @@ impl Similarity {
             num_b += px * qy - py * qx;
             den += px * px + py * py;
         }
-        if !(den > 1e-18) {
+        if den.is_nan() || den <= 1e-18 {
             return None;
         }
         let (a, b) = (num_a / den, num_b / den);
@@ -115,8 +115,12 @@ mod tests {
     use proptest::prelude::*;
 
     fn similarity() -> impl Strategy<Value = Similarity> {
-        (0.0..std::f64::consts::TAU, 0.3..3.0f64, -1e4..1e4f64, -1e4..1e4f64)
-            .prop_map(|(t, s, tx, ty)| Similarity { a: s * t.cos(), b: s * t.sin(), tx, ty })
+        (0.0..std::f64::consts::TAU, 0.3..3.0f64, -1e4..1e4f64, -1e4..1e4f64).prop_map(|(t, s, tx, ty)| Similarity {
+            a: s * t.cos(),
+            b: s * t.sin(),
+            tx,
+            ty,
+        })
     }
 
     proptest! {

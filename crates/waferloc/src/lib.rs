@@ -29,7 +29,7 @@ mod map;
 
 pub use localize::{Found, Localization, Localizer, LocalizerConfig, NotFoundReason, Trace};
 pub use map::{MapConfig, WaferMap};
-pub use waferloc_features::{Corner, DetectorConfig, GrayImage};
+pub use waferloc_features::{detect_corners, Corner, DetectorConfig, GrayImage};
 pub use waferloc_hash::{Binning, IndexConfig, MemoryAccount, VoteConfig, VoteStats};
 pub use waferloc_quadtree::Region;
 pub use waferloc_verify::{Similarity, VerifyConfig};

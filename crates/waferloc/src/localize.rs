@@ -72,7 +72,10 @@ impl LocalizerConfig {
             return bad("vote.orientation_tolerance_deg", v.orientation_tolerance_deg);
         }
         let r = &self.verify;
-        for (f, x) in [("verify.search_tolerance_px", r.search_tolerance_px), ("verify.inlier_tolerance_px", r.inlier_tolerance_px)] {
+        for (f, x) in [
+            ("verify.search_tolerance_px", r.search_tolerance_px),
+            ("verify.inlier_tolerance_px", r.inlier_tolerance_px),
+        ] {
             if !(x.is_finite() && x > 0.0 && x < 50.0) {
                 return bad(f, x);
             }
@@ -234,7 +237,12 @@ impl<'m> Localizer<'m> {
         let k_max = cfg.max_bases;
         let field = (eye.width(), eye.height());
         let corners: Vec<Corner> = detect_corners(eye, &cfg.detector)?;
-        let mut trace = Trace { answers: Vec::with_capacity(k_max), eye_features: corners.len(), stats: VoteStats::default(), verifications: 0 };
+        let mut trace = Trace {
+            answers: Vec::with_capacity(k_max),
+            eye_features: corners.len(),
+            stats: VoteStats::default(),
+            verifications: 0,
+        };
         let fill = |trace: &mut Trace, answer: Localization| {
             while trace.answers.len() < k_max {
                 trace.answers.push(answer.clone());
@@ -250,7 +258,8 @@ impl<'m> Localizer<'m> {
             return Ok(trace);
         }
         let eye_pts: Vec<[f64; 2]> = corners.iter().map(|c| [c.x as f64, c.y as f64]).collect();
-        let eye_features = EyeFeatures::new(eye_pts, field)?.with_directions(corners.iter().map(|c| c.bisector as f64).collect());
+        let eye_features =
+            EyeFeatures::new(eye_pts, field)?.with_directions(corners.iter().map(|c| c.bisector as f64).collect());
         let [s_lo, s_hi] = self.map.index().config().scale_range;
         let s_max = self.map.index().config().scale_range[1];
         let reach = s_max * (field.0 as f64).hypot(field.1 as f64) / 2.0;
@@ -266,7 +275,9 @@ impl<'m> Localizer<'m> {
                     any_candidate = true;
                     let Some((m1, m2)) = self.map.index().basis_points(v.basis) else { continue };
                     let (c1, c2) = (&corners[order.0], &corners[order.1]);
-                    let Some(initial) = Similarity::from_pairs([c1.x as f64, c1.y as f64], [c2.x as f64, c2.y as f64], m1, m2) else {
+                    let Some(initial) =
+                        Similarity::from_pairs([c1.x as f64, c1.y as f64], [c2.x as f64, c2.y as f64], m1, m2)
+                    else {
                         continue;
                     };
                     let center = initial.apply(eye_center(field));
@@ -290,7 +301,11 @@ impl<'m> Localizer<'m> {
                         if scored.iter().any(|s| dist(s.center, center) <= cfg.distinct_px) {
                             continue;
                         }
-                        let matches = h.inliers.iter().map(|&(e, m)| (eye_features.points()[e as usize], map_pts[m as usize])).collect();
+                        let matches = h
+                            .inliers
+                            .iter()
+                            .map(|&(e, m)| (eye_features.points()[e as usize], map_pts[m as usize]))
+                            .collect();
                         scored.push(Scored { hypothesis: h, center, matches });
                     }
                 }
@@ -354,7 +369,13 @@ impl<'m> Localizer<'m> {
         out
     }
 
-    fn decide(&self, scored: &mut [Scored], verifications: usize, any_candidate: bool, eye: &EyeFeatures) -> Localization {
+    fn decide(
+        &self,
+        scored: &mut [Scored],
+        verifications: usize,
+        any_candidate: bool,
+        eye: &EyeFeatures,
+    ) -> Localization {
         let cfg = &self.config;
         if scored.is_empty() {
             return Localization::NotFound(if any_candidate {
@@ -365,7 +386,11 @@ impl<'m> Localizer<'m> {
         }
         let budget = ((verifications.max(1)) as f64 * cfg.hypotheses_per_verification).log10();
         scored.sort_by(|a, b| {
-            b.hypothesis.inliers.len().cmp(&a.hypothesis.inliers.len()).then(a.hypothesis.chance_log10.total_cmp(&b.hypothesis.chance_log10))
+            b.hypothesis
+                .inliers
+                .len()
+                .cmp(&a.hypothesis.inliers.len())
+                .then(a.hypothesis.chance_log10.total_cmp(&b.hypothesis.chance_log10))
         });
         let nfa = |s: &Scored| budget + s.hypothesis.chance_log10;
         let best = &scored[0];

@@ -62,7 +62,13 @@ impl WaferMap {
 
     /// Builds the map of a `width × height` image read tile by tile through `tile(x0, y0, w, h)`,
     /// so that maps larger than memory can be built.
-    pub fn from_source<F>(width: u32, height: u32, pixel_size_um: f64, config: &MapConfig, tile: F) -> Result<Self, Error>
+    pub fn from_source<F>(
+        width: u32,
+        height: u32,
+        pixel_size_um: f64,
+        config: &MapConfig,
+        tile: F,
+    ) -> Result<Self, Error>
     where
         F: FnMut(u32, u32, u32, u32) -> Result<GrayImage, FeatureError>,
     {
@@ -71,7 +77,13 @@ impl WaferMap {
     }
 
     /// Builds the map from corners already found (map px).
-    pub fn from_features(width: u32, height: u32, pixel_size_um: f64, config: &MapConfig, features: Vec<Corner>) -> Result<Self, Error> {
+    pub fn from_features(
+        width: u32,
+        height: u32,
+        pixel_size_um: f64,
+        config: &MapConfig,
+        features: Vec<Corner>,
+    ) -> Result<Self, Error> {
         if width == 0 || height == 0 {
             return Err(Error::EmptyMap);
         }
@@ -80,7 +92,10 @@ impl WaferMap {
         }
         let index = HashIndex::build(&features, width as f64, height as f64, config.index.clone())?;
         let grid = ZGrid::new(width as f64, height as f64, 64.0);
-        let tree = LinearQuadtree::new(grid, features.iter().enumerate().map(|(i, c)| ([c.x as f64, c.y as f64], i as u32)).collect());
+        let tree = LinearQuadtree::new(
+            grid,
+            features.iter().enumerate().map(|(i, c)| ([c.x as f64, c.y as f64], i as u32)).collect(),
+        );
         Ok(Self { width, height, pixel_size_um, config: config.clone(), features, index, tree })
     }
 
