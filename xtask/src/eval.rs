@@ -555,3 +555,106 @@ fn gallery(wafer: &Wafer, records: &[Record], k: usize) -> image::RgbImage {
     }
     img
 }
+
+/// `cargo xtask eval --diagnose N`: where localization fails, basis by basis, on the first N
+/// locatable eye-points: is the basis true (both corners on map corners), is its map basis among
+/// the candidates, and with how many votes against the best.
+pub fn diagnose(opts: &EvalOptions, n: u64) -> Result<()> {
+    use waferloc::VoteStats;
+    let wafer = Wafer::new(SynthConfig { seed: opts.seed, map_size: opts.map_size, ..SynthConfig::default() });
+    let (map, _) = build_map(&wafer, &MapConfig::default())?;
+    let cfg = LocalizerConfig::default();
+    let index = map.index();
+    let stats = (0..n * 2)
+        .into_par_iter()
+        .filter_map(|i| {
+            let eye = wafer.eye_point(i);
+            if !eye.truth.locatable() {
+                return None;
+            }
+            let t = eye.truth.transform?;
+            let img = GrayImage::from_u8(eye.width, eye.height, &eye.pixels).ok()?;
+            let corners = waferloc::detect_corners(&img, &cfg.detector).ok()?;
+            let bases = waferloc_hash::select_bases(index, &corners, (eye.width, eye.height), cfg.max_bases, &cfg.vote);
+            let to_map = |c: &waferloc::Corner| {
+                let (x, y) = (c.x as f64, c.y as f64);
+                [t[0] * x - t[1] * y + t[2], t[1] * x + t[0] * y + t[3]]
+            };
+            let on_map = |p: [f64; 2]| {
+                map.features().iter().any(|m| (m.x as f64 - p[0]).hypot(m.y as f64 - p[1]) <= 1.5)
+            };
+            let repeated = corners.iter().filter(|c| on_map(to_map(c))).count();
+            let mut order: Vec<usize> = (0..corners.len()).collect();
+            order.sort_by(|&a, &b| corners[b].strength.total_cmp(&corners[a].strength));
+            for (rank, &k) in order.iter().enumerate() {
+                let c = &corners[k];
+                let iso = corners.iter().filter(|o| !std::ptr::eq(*o, c)).map(|o| (o.x - c.x).hypot(o.y - c.y)).fold(f32::MAX, f32::min);
+                eprintln!("corner rank {} iso {:.1} bis {} rep {} ob {:.2} blur {:.2} g {:.2}", rank, iso, c.bisector.is_finite() as u8, on_map(to_map(c)) as u8, eye.truth.variation.obliterated_fraction, eye.truth.variation.blur_sigma_px, eye.truth.variation.gamma);
+            }
+            let mut s = [0usize; 6]; // bases, true bases, candidate found, rank 0, eye corners, repeated
+            s[4] = corners.len();
+            s[5] = repeated;
+            for &(e1, e2) in &bases {
+                s[0] += 1;
+                let (p1, p2) = (to_map(&corners[e1]), to_map(&corners[e2]));
+                if !(on_map(p1) && on_map(p2)) {
+                    continue;
+                }
+                s[1] += 1;
+                {
+                    let near = |p: [f64; 2]| map.features().iter().min_by(|a, b| {
+                        (a.x as f64 - p[0]).hypot(a.y as f64 - p[1]).total_cmp(&(b.x as f64 - p[0]).hypot(b.y as f64 - p[1]))
+                    });
+                    if let (Some(m1), Some(m2)) = (near(p1), near(p2)) {
+                        use waferloc_hash::key::{orientation_key, wrap_quarter, corner_class};
+                        let be = ((corners[e2].y - corners[e1].y) as f64).atan2((corners[e2].x - corners[e1].x) as f64);
+                        let bm = ((m2.y - m1.y) as f64).atan2((m2.x - m1.x) as f64);
+                        let fe = orientation_key(corners[e1].orientation as f64, corners[e2].orientation as f64, be);
+                        let fm = orientation_key(m1.orientation as f64, m2.orientation as f64, bm);
+                        let ce = corner_class(corners[e1].bisector as f64, be, fe);
+                        let cm = corner_class(m1.bisector as f64, bm, fm);
+                        let lm = ((m2.y - m1.y) as f64).hypot((m2.x - m1.x) as f64);
+                        eprintln!("phi err {:.2} deg, class {ce} vs {cm}, map len {lm:.1}, phi_map {:.1}", wrap_quarter(fe - fm).to_degrees(), fm.to_degrees());
+                    }
+                }
+                for order in [(e1, e2), (e2, e1)] {
+                    let mut votes = Vec::new();
+                    let mut st = VoteStats::default();
+                    let wide = waferloc::VoteConfig { max_candidates: 1000, min_votes: 1, ..cfg.vote.clone() };
+                    index.vote(&corners, order, None, &wide, &mut st, &mut votes);
+                    let (q1, q2) = (to_map(&corners[order.0]), to_map(&corners[order.1]));
+                    let hit = votes.iter().position(|v| {
+                        index.basis_points(v.basis).is_some_and(|(a, b)| {
+                            let d = |u: [f64; 2], w: [f64; 2]| (u[0] - w[0]).hypot(u[1] - w[1]);
+                            (d(a, q1) <= 1.5 && d(b, q2) <= 1.5) || (d(a, q2) <= 1.5 && d(b, q1) <= 1.5)
+                        })
+                    });
+                    if let Some(r) = hit {
+                        s[2] += 1;
+                        if r < cfg.vote.max_candidates && votes[r].votes >= cfg.vote.min_votes {
+                            s[3] += 1;
+                        }
+                        eprintln!("eye {} basis rank {r} votes {} best {}", i, votes[r].votes, votes[0].votes);
+                    }
+                }
+            }
+            Some(s)
+        })
+        .collect::<Vec<_>>();
+    let sum = |k: usize| stats.iter().map(|s| s[k]).sum::<usize>();
+    println!(
+        "{} locatable eye-points: {} eye corners, {} on map corners ({:.1} %); {} bases, {} true ({:.1} %); true basis among votes (either order) {}, within the top {} with ≥ {} votes {}",
+        stats.len(),
+        sum(4),
+        sum(5),
+        100.0 * sum(5) as f64 / sum(4).max(1) as f64,
+        sum(0),
+        sum(1),
+        100.0 * sum(1) as f64 / sum(0).max(1) as f64,
+        sum(2),
+        cfg.vote.max_candidates,
+        cfg.vote.min_votes,
+        sum(3)
+    );
+    Ok(())
+}

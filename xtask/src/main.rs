@@ -62,6 +62,9 @@ enum Task {
         /// The CI regression run: 1,000 eye-points, no side studies, and fail outside the gates.
         #[arg(long)]
         quick: bool,
+        /// Instead of the evaluation, trace where localization fails on N locatable eye-points.
+        #[arg(long)]
+        diagnose: Option<u64>,
     },
     /// Measure corner repeatability and accuracy per variation; writes the table into docs/BENCHMARKS.md.
     Features {
@@ -105,7 +108,11 @@ fn main() -> Result<()> {
             }
             synth::write_dataset(&out, SynthConfig { seed, map_size, ..SynthConfig::default() }, eyes)
         }
-        Task::Eval { seed, eyes, map_size, side_eyes, timing_eyes, quick } => {
+        Task::Eval { seed, map_size, diagnose: Some(n), .. } => eval::diagnose(
+            &eval::EvalOptions { seed, eyes: 0, map_size, side_eyes: 0, timing_eyes: 0, gate: None },
+            n,
+        ),
+        Task::Eval { seed, eyes, map_size, side_eyes, timing_eyes, quick, diagnose: None } => {
             let opts = if quick {
                 eval::EvalOptions {
                     seed,

@@ -48,6 +48,10 @@ pub struct DetectorConfig {
     pub border_px: u32,
     /// Refine positions to sub-pixel accuracy (Förstner). Default true.
     pub subpixel: bool,
+    /// Radius of the box over which a corner's edge orientation (mod 90°) is averaged, px: the
+    /// layout grid's direction is the same over a wide area, and many edges estimate it far better
+    /// than a corner's own few. Default 32.
+    pub orientation_radius_px: u32,
 }
 
 impl Default for DetectorConfig {
@@ -63,6 +67,7 @@ impl Default for DetectorConfig {
             max_per_cell: 12,
             border_px: 4,
             subpixel: true,
+            orientation_radius_px: 32,
         }
     }
 }
@@ -103,6 +108,9 @@ struct Fields {
     gx: Vec<f32>,
     gy: Vec<f32>,
     response: Vec<f32>,
+    /// Box means of |g|²·(cos 4φ, sin 4φ): the local grid orientation.
+    orient_c: Vec<f32>,
+    orient_s: Vec<f32>,
 }
 
 fn fields(img: &GrayImage, cfg: &DetectorConfig) -> Fields {
@@ -138,7 +146,18 @@ fn fields(img: &GrayImage, cfg: &DetectorConfig) -> Fields {
             lmin / (local[i] + floor)
         })
         .collect();
-    Fields { w, h, gx, gy, response }
+    let (c4, s4): (Vec<f32>, Vec<f32>) = gx
+        .iter()
+        .zip(&gy)
+        .map(|(&x, &y)| {
+            let (re2, im2) = (x * x - y * y, 2.0 * x * y);
+            let n = (x * x + y * y).max(1e-20);
+            ((re2 * re2 - im2 * im2) / n, 2.0 * re2 * im2 / n)
+        })
+        .unzip();
+    let r = cfg.orientation_radius_px as usize;
+    let (orient_c, orient_s) = (box_mean(&c4, w, h, r), box_mean(&s4, w, h, r));
+    Fields { w, h, gx, gy, response, orient_c, orient_s }
 }
 
 /// Detects corners in `img`.
@@ -230,7 +249,7 @@ fn cap_per_cell(
 
 /// Förstner refinement: the point nearest, in the least-squares sense, to every edge line through
 /// the window (each pixel's line is normal to its gradient), weighted by gradient energy and a
-/// Gaussian window; and the orientation from the quadrupled gradient angle over the same window.
+/// Gaussian window; and the arms' direction over the same window.
 fn refine(f: &Fields, x: usize, y: usize, strength: f32, cfg: &DetectorConfig) -> Corner {
     let w = f.w;
     let rad = (2.0 * cfg.integration_sigma_px).ceil() as isize + 1;
@@ -291,7 +310,14 @@ fn refine(f: &Fields, x: usize, y: usize, strength: f32, cfg: &DetectorConfig) -
         cx = nx;
         cy = ny;
     }
-    let orientation = orient.1.atan2(orient.0) / 4.0;
+    // The grid orientation of the neighbourhood, or the corner's own where the area is too small.
+    let (ix, iy) = (x.min(f.w - 1), y.min(f.h - 1));
+    let (c, s) = (f.orient_c[iy * f.w + ix], f.orient_s[iy * f.w + ix]);
+    let orientation = if cfg.orientation_radius_px > 0 && c * c + s * s > 0.0 {
+        s.atan2(c) / 4.0
+    } else {
+        orient.1.atan2(orient.0) / 4.0
+    };
     // The arms' pull must be a fair part of the window radius to give a direction.
     let pull = (arms.0 * arms.0 + arms.1 * arms.1).sqrt() / arms.2.max(1e-20);
     let bisector = if pull > 0.25 { arms.1.atan2(arms.0) } else { f32::NAN };
