@@ -580,16 +580,28 @@ pub fn diagnose(opts: &EvalOptions, n: u64) -> Result<()> {
                 let (x, y) = (c.x as f64, c.y as f64);
                 [t[0] * x - t[1] * y + t[2], t[1] * x + t[0] * y + t[3]]
             };
-            let on_map = |p: [f64; 2]| {
-                map.features().iter().any(|m| (m.x as f64 - p[0]).hypot(m.y as f64 - p[1]) <= 1.5)
-            };
+            let on_map =
+                |p: [f64; 2]| map.features().iter().any(|m| (m.x as f64 - p[0]).hypot(m.y as f64 - p[1]) <= 1.5);
             let repeated = corners.iter().filter(|c| on_map(to_map(c))).count();
             let mut order: Vec<usize> = (0..corners.len()).collect();
             order.sort_by(|&a, &b| corners[b].strength.total_cmp(&corners[a].strength));
             for (rank, &k) in order.iter().enumerate() {
                 let c = &corners[k];
-                let iso = corners.iter().filter(|o| !std::ptr::eq(*o, c)).map(|o| (o.x - c.x).hypot(o.y - c.y)).fold(f32::MAX, f32::min);
-                eprintln!("corner rank {} iso {:.1} bis {} rep {} ob {:.2} blur {:.2} g {:.2}", rank, iso, c.bisector.is_finite() as u8, on_map(to_map(c)) as u8, eye.truth.variation.obliterated_fraction, eye.truth.variation.blur_sigma_px, eye.truth.variation.gamma);
+                let iso = corners
+                    .iter()
+                    .filter(|o| !std::ptr::eq(*o, c))
+                    .map(|o| (o.x - c.x).hypot(o.y - c.y))
+                    .fold(f32::MAX, f32::min);
+                eprintln!(
+                    "corner rank {} iso {:.1} bis {} rep {} ob {:.2} blur {:.2} g {:.2}",
+                    rank,
+                    iso,
+                    c.bisector.is_finite() as u8,
+                    on_map(to_map(c)) as u8,
+                    eye.truth.variation.obliterated_fraction,
+                    eye.truth.variation.blur_sigma_px,
+                    eye.truth.variation.gamma
+                );
             }
             let mut s = [0usize; 6]; // bases, true bases, candidate found, rank 0, eye corners, repeated
             s[4] = corners.len();
@@ -602,11 +614,15 @@ pub fn diagnose(opts: &EvalOptions, n: u64) -> Result<()> {
                 }
                 s[1] += 1;
                 {
-                    let near = |p: [f64; 2]| map.features().iter().min_by(|a, b| {
-                        (a.x as f64 - p[0]).hypot(a.y as f64 - p[1]).total_cmp(&(b.x as f64 - p[0]).hypot(b.y as f64 - p[1]))
-                    });
+                    let near = |p: [f64; 2]| {
+                        map.features().iter().min_by(|a, b| {
+                            (a.x as f64 - p[0])
+                                .hypot(a.y as f64 - p[1])
+                                .total_cmp(&(b.x as f64 - p[0]).hypot(b.y as f64 - p[1]))
+                        })
+                    };
                     if let (Some(m1), Some(m2)) = (near(p1), near(p2)) {
-                        use waferloc_hash::key::{orientation_key, wrap_quarter, corner_class};
+                        use waferloc_hash::key::{corner_class, orientation_key, wrap_quarter};
                         let be = ((corners[e2].y - corners[e1].y) as f64).atan2((corners[e2].x - corners[e1].x) as f64);
                         let bm = ((m2.y - m1.y) as f64).atan2((m2.x - m1.x) as f64);
                         let fe = orientation_key(corners[e1].orientation as f64, corners[e2].orientation as f64, be);
@@ -614,7 +630,11 @@ pub fn diagnose(opts: &EvalOptions, n: u64) -> Result<()> {
                         let ce = corner_class(corners[e1].bisector as f64, be, fe);
                         let cm = corner_class(m1.bisector as f64, bm, fm);
                         let lm = ((m2.y - m1.y) as f64).hypot((m2.x - m1.x) as f64);
-                        eprintln!("phi err {:.2} deg, class {ce} vs {cm}, map len {lm:.1}, phi_map {:.1}", wrap_quarter(fe - fm).to_degrees(), fm.to_degrees());
+                        eprintln!(
+                            "phi err {:.2} deg, class {ce} vs {cm}, map len {lm:.1}, phi_map {:.1}",
+                            wrap_quarter(fe - fm).to_degrees(),
+                            fm.to_degrees()
+                        );
                     }
                 }
                 for order in [(e1, e2), (e2, e1)] {

@@ -108,10 +108,9 @@ fn main() -> Result<()> {
             }
             synth::write_dataset(&out, SynthConfig { seed, map_size, ..SynthConfig::default() }, eyes)
         }
-        Task::Eval { seed, map_size, diagnose: Some(n), .. } => eval::diagnose(
-            &eval::EvalOptions { seed, eyes: 0, map_size, side_eyes: 0, timing_eyes: 0, gate: None },
-            n,
-        ),
+        Task::Eval { seed, map_size, diagnose: Some(n), .. } => {
+            eval::diagnose(&eval::EvalOptions { seed, eyes: 0, map_size, side_eyes: 0, timing_eyes: 0, gate: None }, n)
+        }
         Task::Eval { seed, eyes, map_size, side_eyes, timing_eyes, quick, diagnose: None } => {
             let opts = if quick {
                 eval::EvalOptions {

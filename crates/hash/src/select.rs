@@ -57,7 +57,8 @@ pub fn select_bases(
             if !index.eye_basis_usable(eye, (i, j), vote) {
                 continue;
             }
-            let cell = ((mx / w * SPREAD as f64) as usize).min(SPREAD - 1) + SPREAD * ((my / h * SPREAD as f64) as usize).min(SPREAD - 1);
+            let cell = ((mx / w * SPREAD as f64) as usize).min(SPREAD - 1)
+                + SPREAD * ((my / h * SPREAD as f64) as usize).min(SPREAD - 1);
             pairs.push((ri + rj, cell, i, j));
         }
     }

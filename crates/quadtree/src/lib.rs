@@ -35,9 +35,17 @@ pub struct Region {
 }
 
 impl Region {
-    /// The box with corners `(x0, y0)` and `(x1, y1)`, in either order.
+    /// The box with corners `(x0, y0)` and `(x1, y1)`, in either order. A NaN bound stays NaN
+    /// (so callers can reject it), it is not dropped.
     pub fn new(x0: f64, y0: f64, x1: f64, y1: f64) -> Self {
-        Self { x0: x0.min(x1), y0: y0.min(y1), x1: x0.max(x1), y1: y0.max(y1) }
+        let order = |a: f64, b: f64| if a <= b { (a, b) } else { (b, a) };
+        let ((x0, x1), (y0, y1)) = (order(x0, x1), order(y0, y1));
+        Self { x0, y0, x1, y1 }
+    }
+
+    /// True when every bound is finite.
+    pub fn is_finite(&self) -> bool {
+        [self.x0, self.y0, self.x1, self.y1].iter().all(|v| v.is_finite())
     }
 
     /// The box grown by `m` on every side.

@@ -228,10 +228,8 @@ impl<'m> Localizer<'m> {
 
     /// The answer after each basis, with the work done.
     pub fn trace(&self, eye: &GrayImage, region: Option<Region>) -> Result<Trace, Error> {
-        if let Some(r) = region {
-            if ![r.x0, r.y0, r.x1, r.y1].iter().all(|v| v.is_finite()) {
-                return Err(Error::InvalidRegion);
-            }
+        if region.is_some_and(|r| !r.is_finite()) {
+            return Err(Error::InvalidRegion);
         }
         let cfg = &self.config;
         let k_max = cfg.max_bases;

@@ -1,0 +1,123 @@
+//! End-to-end behaviour of the facade on a small synthetic wafer.
+
+use rayon::prelude::*;
+use waferloc::{GrayImage, Localization, Localizer, LocalizerConfig, MapConfig, Region, WaferMap};
+use waferloc_synth::{SynthConfig, VariationConfig, VariationKind, Wafer};
+
+fn wafer(variation: VariationConfig) -> Wafer {
+    Wafer::new(SynthConfig { seed: 11, map_size: (1536, 1536), variation, ..SynthConfig::default() })
+}
+
+fn map_of(w: &Wafer) -> WaferMap {
+    let (mw, mh) = w.config().map_size;
+    WaferMap::from_source(mw, mh, 0.5, &MapConfig::default(), |x, y, tw, th| {
+        GrayImage::from_u8(tw, th, &w.render_map(x, y, tw, th))
+    })
+    .expect("map builds")
+}
+
+fn eye(w: &Wafer, i: u64) -> (GrayImage, waferloc_synth::EyeTruth) {
+    let e = w.eye_point(i);
+    (GrayImage::from_u8(e.width, e.height, &e.pixels).expect("size"), e.truth)
+}
+
+/// True when `answer` is a hit for `truth` (BRIEF §3 scoring).
+fn is_hit(answer: &Localization, t: [f64; 4]) -> bool {
+    let Some(f) = answer.found() else { return false };
+    let c = 127.5;
+    let centre = [t[0] * c - t[1] * c + t[2], t[1] * c + t[0] * c + t[3]];
+    let da = ((f.angle_deg - t[1].atan2(t[0]).to_degrees() + 540.0).rem_euclid(360.0) - 180.0).abs();
+    (f.center[0] - centre[0]).hypot(f.center[1] - centre[1]) <= 2.0
+        && da <= 1.0
+        && (f.scale / t[0].hypot(t[1]) - 1.0).abs() <= 0.01
+}
+
+#[test]
+fn locates_rotated_rescaled_inverted_eye_points_and_never_guesses() {
+    let v = VariationConfig {
+        enabled: vec![VariationKind::Rotation, VariationKind::Scale, VariationKind::Gamma, VariationKind::Inversion],
+        ..VariationConfig::full()
+    };
+    let w = wafer(v);
+    let map = map_of(&w);
+    let loc = Localizer::new(&map, LocalizerConfig::default()).unwrap();
+    let (mut locatable, mut hits) = (0, 0);
+    for i in 0..40 {
+        let (img, truth) = eye(&w, i);
+        let answer = loc.localize(&img).unwrap();
+        match truth.transform {
+            Some(t) => {
+                if let Some(f) = answer.found() {
+                    assert!(is_hit(&answer, t), "eye-point {i}: found at {:?}, truth {t:?}", f.center);
+                }
+                if truth.locatable() {
+                    locatable += 1;
+                    hits += is_hit(&answer, t) as usize;
+                }
+            }
+            None => assert!(answer.found().is_none(), "eye-point {i} is off the map but was found"),
+        }
+    }
+    assert!(hits * 2 >= locatable, "{hits} hits of {locatable} locatable eye-points");
+}
+
+#[test]
+fn concurrent_calls_give_the_serial_answers() {
+    let w = wafer(VariationConfig::full());
+    let map = map_of(&w);
+    let loc = Localizer::new(&map, LocalizerConfig::default()).unwrap();
+    let eyes: Vec<GrayImage> = (0..24).map(|i| eye(&w, i).0).collect();
+    let serial: Vec<Localization> = eyes.iter().map(|e| loc.localize(e).unwrap()).collect();
+    let parallel: Vec<Localization> = eyes.par_iter().map(|e| loc.localize(e).unwrap()).collect();
+    assert_eq!(serial, parallel);
+}
+
+#[test]
+fn a_region_that_excludes_the_truth_finds_nothing_there() {
+    let v = VariationConfig { enabled: vec![VariationKind::Rotation], ..VariationConfig::full() };
+    let w = wafer(v);
+    let map = map_of(&w);
+    let loc = Localizer::new(&map, LocalizerConfig::default()).unwrap();
+    for i in 0..20 {
+        let (img, truth) = eye(&w, i);
+        let Some(t) = truth.transform else { continue };
+        let c = [t[0] * 127.5 - t[1] * 127.5 + t[2], t[1] * 127.5 + t[0] * 127.5 + t[3]];
+        // A box of one field, well away from the truth.
+        let far = if c[0] < 768.0 { c[0] + 600.0 } else { c[0] - 600.0 };
+        let answer = loc.localize_in(&img, Region::new(far - 128.0, c[1] - 128.0, far + 128.0, c[1] + 128.0)).unwrap();
+        assert!(answer.found().is_none(), "eye-point {i} found outside its region: {answer:?}");
+        // And around the truth, anything found is the truth.
+        let near = loc.localize_in(&img, Region::new(c[0] - 200.0, c[1] - 200.0, c[0] + 200.0, c[1] + 200.0)).unwrap();
+        if near.found().is_some() {
+            assert!(is_hit(&near, t));
+        }
+    }
+}
+
+#[test]
+fn degenerate_eye_points_are_not_found_and_bad_settings_are_errors() {
+    let w = wafer(VariationConfig::full());
+    let map = map_of(&w);
+    let loc = Localizer::new(&map, LocalizerConfig::default()).unwrap();
+    let cases: Vec<(&str, GrayImage)> = vec![
+        ("1 px", GrayImage::new(1, 1, vec![3.0]).unwrap()),
+        ("empty", GrayImage::new(0, 0, vec![]).unwrap()),
+        ("black", GrayImage::new(256, 256, vec![0.0; 65536]).unwrap()),
+        ("white", GrayImage::new(256, 256, vec![255.0; 65536]).unwrap()),
+        ("elongated", GrayImage::new(4000, 3, vec![9.0; 12000]).unwrap()),
+        (
+            "noise",
+            GrayImage::new(256, 256, (0..65536u64).map(|i| ((i * 2_654_435_761) % 251) as f32).collect()).unwrap(),
+        ),
+    ];
+    for (name, img) in cases {
+        let a = loc.localize(&img).unwrap();
+        assert!(a.found().is_none(), "{name}: {a:?}");
+    }
+    let bad = LocalizerConfig { max_false_alarm_log10: f64::NAN, ..LocalizerConfig::default() };
+    assert!(Localizer::new(&map, bad).is_err());
+    let bad = LocalizerConfig { max_bases: 0, ..LocalizerConfig::default() };
+    assert!(Localizer::new(&map, bad).is_err());
+    let img = eye(&w, 0).0;
+    assert!(loc.localize_in(&img, Region::new(f64::NAN, 0.0, 1.0, 1.0)).is_err());
+}
