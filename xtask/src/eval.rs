@@ -27,6 +27,8 @@ pub struct EvalOptions {
     pub timing_eyes: u64,
     /// Regression gate: fail when the figures fall outside these bounds.
     pub gate: Option<Gate>,
+    /// The eye-points' variation.
+    pub variation: VariationConfig,
 }
 
 /// Bounds the quick run must meet in CI.
@@ -181,7 +183,12 @@ fn tally(records: &[Record], k: usize) -> ByBases {
 pub fn run(root: &Path, opts: &EvalOptions) -> Result<()> {
     let out_dir = root.join("target/eval");
     fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
-    let synth = SynthConfig { seed: opts.seed, map_size: opts.map_size, ..SynthConfig::default() };
+    let synth = SynthConfig {
+        seed: opts.seed,
+        map_size: opts.map_size,
+        variation: opts.variation.clone(),
+        ..SynthConfig::default()
+    };
     let wafer = Wafer::new(synth.clone());
     eprintln!("building the {} × {} map of seed {} ...", opts.map_size.0, opts.map_size.1, opts.seed);
     let map_config = MapConfig::default();
@@ -206,6 +213,11 @@ pub fn run(root: &Path, opts: &EvalOptions) -> Result<()> {
     let pass_s = t.elapsed().as_secs_f64();
     let by_bases: Vec<ByBases> = (0..k0).map(|k| tally(&records, k)).collect();
     let main = &by_bases[k0 - 1];
+    for r in records.iter().filter(|r| r.outcomes[k0 - 1].0 == Outcome::FalseAlarm) {
+        if let Some(f) = r.trace.answers[k0 - 1].found() {
+            eprintln!("false alarm {} ({}, present {}): {} inliers, rms {:.2} px, log10 false alarms {:.1}, scale {:.3}, angle {:.1}", r.truth.id, r.truth.class.name(), r.truth.present, f.inliers, f.rms_px, f.false_alarm_log10, f.scale, f.angle_deg);
+        }
+    }
     // Errors of the hits at the default bases.
     let mut pos: Vec<f64> = Vec::new();
     let mut ang: Vec<f64> = Vec::new();
@@ -271,6 +283,7 @@ pub fn run(root: &Path, opts: &EvalOptions) -> Result<()> {
         timing.n, timing.median_ms, timing.p95_ms, timing.features_median_ms
     ));
     md.push_str(&class_table(&records, k0 - 1));
+    md.push_str(&miss_reasons(&records, k0 - 1));
     md.push_str(&predicted_vs_observed(&records, k0 - 1));
 
     let mut summary = serde_json::json!({
@@ -369,6 +382,43 @@ fn class_table(records: &[Record], k: usize) -> String {
     for (name, [h, f, m, c]) in by {
         let n = h + f + m + c;
         s.push_str(&format!("| {name} | {n} | {h} | {f} | {m} | {c} |\n"));
+    }
+    s.push('\n');
+    s
+}
+
+/// Why locatable eye-points were missed: the answer they got.
+fn miss_reasons(records: &[Record], k: usize) -> String {
+    let mut by: BTreeMap<String, usize> = BTreeMap::new();
+    for r in records.iter().filter(|r| r.truth.locatable() && r.outcomes[k].0 == Outcome::Miss) {
+        let key = match &r.trace.answers[k] {
+            Localization::Ambiguous { .. } => "ambiguous".to_string(),
+            Localization::NotFound(waferloc::NotFoundReason::NotVerified { best_inliers, best_false_alarm_log10 }) => {
+                let band = match best_inliers {
+                    0 => "no candidate verified".to_string(),
+                    n => format!(
+                        "best verified {}–{} inliers, log10 false alarms {}",
+                        n / 10 * 10,
+                        n / 10 * 10 + 9,
+                        if *best_false_alarm_log10 > -10.0 { "> −10" } else { "≤ −10" }
+                    ),
+                };
+                format!("not found: not verified ({band})")
+            }
+            Localization::NotFound(reason) => {
+                let s = serde_json::to_value(reason)
+                    .ok()
+                    .and_then(|v| v.get("reason").and_then(|x| x.as_str()).map(String::from));
+                format!("not found: {}", s.unwrap_or_default())
+            }
+            Localization::Found(_) => "found".to_string(),
+        };
+        *by.entry(key).or_default() += 1;
+    }
+    let mut s =
+        String::from("## Why locatable eye-points were missed (default bases)\n\n| answer | eye-points |\n|---|---|\n");
+    for (k, n) in by {
+        s.push_str(&format!("| {k} | {n} |\n"));
     }
     s.push('\n');
     s
@@ -561,7 +611,12 @@ fn gallery(wafer: &Wafer, records: &[Record], k: usize) -> image::RgbImage {
 /// the candidates, and with how many votes against the best.
 pub fn diagnose(opts: &EvalOptions, n: u64) -> Result<()> {
     use waferloc::VoteStats;
-    let wafer = Wafer::new(SynthConfig { seed: opts.seed, map_size: opts.map_size, ..SynthConfig::default() });
+    let wafer = Wafer::new(SynthConfig {
+        seed: opts.seed,
+        map_size: opts.map_size,
+        variation: opts.variation.clone(),
+        ..SynthConfig::default()
+    });
     let (map, _) = build_map(&wafer, &MapConfig::default())?;
     let cfg = LocalizerConfig::default();
     let index = map.index();

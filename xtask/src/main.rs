@@ -54,7 +54,7 @@ enum Task {
         #[arg(long, default_value = "4096,4096", value_parser = parse_size)]
         map_size: (u32, u32),
         /// Eye-points of each side study (plain bins, each variation alone); 0 skips them.
-        #[arg(long, default_value_t = 2000)]
+        #[arg(long, default_value_t = 1000)]
         side_eyes: u64,
         /// Eye-points timed one by one on one thread.
         #[arg(long, default_value_t = 500)]
@@ -62,6 +62,10 @@ enum Task {
         /// The CI regression run: 1,000 eye-points, no side studies, and fail outside the gates.
         #[arg(long)]
         quick: bool,
+        /// Variation of the eye-points: `full` (the standard mix), `none`, or one kind alone
+        /// (rotation, scale, process, obliteration, gamma, inversion, blur, noise).
+        #[arg(long, default_value = "full", value_parser = parse_variation)]
+        variation: waferloc_synth::VariationConfig,
         /// Instead of the evaluation, trace where localization fails on N locatable eye-points.
         #[arg(long)]
         diagnose: Option<u64>,
@@ -78,6 +82,19 @@ enum Task {
         #[arg(long)]
         picture: Option<u64>,
     },
+}
+
+fn parse_variation(s: &str) -> Result<waferloc_synth::VariationConfig, String> {
+    use waferloc_synth::{VariationConfig, VariationKind};
+    match s {
+        "full" => Ok(VariationConfig::full()),
+        "none" => Ok(VariationConfig::clean()),
+        _ => VariationKind::ALL
+            .iter()
+            .find(|k| k.name() == s)
+            .map(|k| VariationConfig::only(*k))
+            .ok_or_else(|| format!("unknown variation {s:?}: full, none, or one of rotation, scale, process, obliteration, gamma, inversion, blur, noise")),
+    }
 }
 
 fn parse_size(s: &str) -> Result<(u32, u32), String> {
@@ -108,10 +125,11 @@ fn main() -> Result<()> {
             }
             synth::write_dataset(&out, SynthConfig { seed, map_size, ..SynthConfig::default() }, eyes)
         }
-        Task::Eval { seed, map_size, diagnose: Some(n), .. } => {
-            eval::diagnose(&eval::EvalOptions { seed, eyes: 0, map_size, side_eyes: 0, timing_eyes: 0, gate: None }, n)
-        }
-        Task::Eval { seed, eyes, map_size, side_eyes, timing_eyes, quick, diagnose: None } => {
+        Task::Eval { seed, map_size, diagnose: Some(n), variation, .. } => eval::diagnose(
+            &eval::EvalOptions { seed, eyes: 0, map_size, side_eyes: 0, timing_eyes: 0, gate: None, variation },
+            n,
+        ),
+        Task::Eval { seed, eyes, map_size, side_eyes, timing_eyes, quick, diagnose: None, variation } => {
             let opts = if quick {
                 eval::EvalOptions {
                     seed,
@@ -124,9 +142,10 @@ fn main() -> Result<()> {
                         max_false_alarms: 2,
                         max_miss_rate: GATE_MAX_MISS,
                     }),
+                    variation: waferloc_synth::VariationConfig::full(),
                 }
             } else {
-                eval::EvalOptions { seed, eyes, map_size, side_eyes, timing_eyes, gate: None }
+                eval::EvalOptions { seed, eyes, map_size, side_eyes, timing_eyes, gate: None, variation }
             };
             eval::run(&project_root(), &opts)
         }

@@ -182,7 +182,7 @@ pub struct VoteConfig {
 
 impl Default for VoteConfig {
     fn default() -> Self {
-        Self { feature_sigma_px: 0.35, voting_k: 2.5, orientation_tolerance_deg: 4.0, min_votes: 4, max_candidates: 4 }
+        Self { feature_sigma_px: 0.35, voting_k: 2.5, orientation_tolerance_deg: 4.0, min_votes: 3, max_candidates: 8 }
     }
 }
 

@@ -363,8 +363,7 @@ pub fn verify(
         })
         .sum();
     let rms_px = (sq / inliers.len() as f64).sqrt();
-    let p = 1.0 - (-eye.density() * std::f64::consts::PI * tol2).exp();
-    let chance = chance_log10(inliers.len(), projected.len(), p);
+    let chance = chance_log10(inliers.len(), projected.len(), model_chance_rate(eye, cfg));
     Some(Hypothesis {
         transform: current,
         inliers: inliers.iter().map(|m| (m.0, m.1)).collect(),
@@ -372,6 +371,44 @@ pub fn verify(
         rms_px,
         chance_log10: chance,
     })
+}
+
+/// The chance that a map point lands on an eye feature at a *wrong* pose near `transform`,
+/// measured rather than modelled: the pose is shifted in the eye frame by 24 vectors (8
+/// directions × 4, 9 and 16 px) and the matches each shifted pose finds are counted. Structured
+/// content — lines, rows, grids — matches itself far more often than scattered points would,
+/// and this rate says by how much; use the larger of it and the density model in
+/// [`chance_log10`].
+///
+/// # Runtime
+/// 24 × O(m log n).
+pub fn local_chance_rate(eye: &EyeFeatures, map: MapPoints, transform: &Similarity, cfg: &VerifyConfig) -> f64 {
+    let Some(to_eye) = transform.inverse() else { return 1.0 };
+    let gate = Gate {
+        map_dirs: map.directions,
+        rotation: to_eye.b.atan2(to_eye.a),
+        tolerance: cfg.direction_tolerance_deg.to_radians(),
+    };
+    let (mut matched, mut tested) = (0usize, 0usize);
+    for radius in [4.0, 9.0, 16.0] {
+        for k in 0..8 {
+            let t = k as f64 * std::f64::consts::FRAC_PI_4 + radius * 0.1;
+            let shifted = Similarity { tx: to_eye.tx + radius * t.cos(), ty: to_eye.ty + radius * t.sin(), ..to_eye };
+            let projected = project(map.points, &shifted, eye.field, cfg.border_px);
+            tested += projected.len();
+            matched += correspond(eye, &projected, cfg.inlier_tolerance_px, &gate).len();
+        }
+    }
+    if tested == 0 {
+        return 1.0;
+    }
+    matched as f64 / tested as f64
+}
+
+/// The density model's chance that one projected map point lands within the inlier tolerance of
+/// some eye feature: `1 − exp(−ρ·π·τ²)`.
+pub fn model_chance_rate(eye: &EyeFeatures, cfg: &VerifyConfig) -> f64 {
+    1.0 - (-eye.density() * std::f64::consts::PI * cfg.inlier_tolerance_px.powi(2)).exp()
 }
 
 #[cfg(test)]

@@ -4,7 +4,10 @@ use serde::{Deserialize, Serialize};
 use waferloc_features::{detect_corners, Corner, DetectorConfig, GrayImage};
 use waferloc_hash::{select_bases, Vote, VoteConfig, VoteStats};
 use waferloc_quadtree::Region;
-use waferloc_verify::{verify, EyeFeatures, Hypothesis, MapPoints, Similarity, VerifyConfig};
+use waferloc_verify::{
+    chance_log10, local_chance_rate, model_chance_rate, verify, EyeFeatures, Hypothesis, MapPoints, Similarity,
+    VerifyConfig,
+};
 
 use crate::map::WaferMap;
 use crate::Error;
@@ -28,10 +31,13 @@ pub struct LocalizerConfig {
     /// refitting add). Default 20.
     pub hypotheses_per_verification: f64,
     /// A second distinct pose whose inliers reach this fraction of the best's makes the answer
-    /// ambiguous. Default 0.7.
+    /// ambiguous. Default 0.85.
     pub ambiguity_ratio: f64,
     /// Poses whose centres differ by more than this are distinct, map px. Default 3.
     pub distinct_px: f64,
+    /// A pose pointed at by one basis only needs log10 expected false alarms of at most this;
+    /// from two bases, `max_false_alarm_log10` suffices. Default −60.
+    pub unsupported_false_alarm_log10: f64,
     /// Stop early once a pose has been accepted with log10 false alarms at most this
     /// (and at least two bases have been tried). Default −60.
     pub early_stop_log10: f64,
@@ -46,8 +52,9 @@ impl Default for LocalizerConfig {
             max_bases: 8,
             max_false_alarm_log10: -25.0,
             hypotheses_per_verification: 20.0,
-            ambiguity_ratio: 0.7,
+            ambiguity_ratio: 0.85,
             distinct_px: 3.0,
+            unsupported_false_alarm_log10: -60.0,
             early_stop_log10: -60.0,
         }
     }
@@ -86,6 +93,7 @@ impl LocalizerConfig {
         for (f, x) in [
             ("max_false_alarm_log10", self.max_false_alarm_log10),
             ("early_stop_log10", self.early_stop_log10),
+            ("unsupported_false_alarm_log10", self.unsupported_false_alarm_log10),
             ("hypotheses_per_verification", self.hypotheses_per_verification),
             ("ambiguity_ratio", self.ambiguity_ratio),
             ("distinct_px", self.distinct_px),
@@ -201,6 +209,8 @@ struct Scored {
     hypothesis: Hypothesis,
     center: [f64; 2],
     matches: Vec<([f64; 2], [f64; 2])>,
+    /// The bases (bit k for basis k) whose votes led to this pose: independent support.
+    bases: u64,
 }
 
 impl<'m> Localizer<'m> {
@@ -279,7 +289,9 @@ impl<'m> Localizer<'m> {
                         continue;
                     };
                     let center = initial.apply(eye_center(field));
-                    if scored.iter().any(|s| dist(s.center, center) <= cfg.distinct_px) {
+                    // A basis's pose is only as good as its two points: a few px at the centre.
+                    if let Some(s) = scored.iter_mut().find(|s| dist(s.center, center) <= SAME_POSE_PX) {
+                        s.bases |= 1 << k.min(63);
                         continue; // Already verified this pose.
                     }
                     let (map_pts, map_dirs) = self.map.points_near(&initial, field);
@@ -296,7 +308,8 @@ impl<'m> Localizer<'m> {
                         if region.is_some_and(|r| !r.grown(cfg.distinct_px).contains(center)) {
                             continue;
                         }
-                        if scored.iter().any(|s| dist(s.center, center) <= cfg.distinct_px) {
+                        if let Some(s) = scored.iter_mut().find(|s| dist(s.center, center) <= cfg.distinct_px) {
+                            s.bases |= 1 << k.min(63);
                             continue;
                         }
                         let matches = h
@@ -304,7 +317,7 @@ impl<'m> Localizer<'m> {
                             .iter()
                             .map(|&(e, m)| (eye_features.points()[e as usize], map_pts[m as usize]))
                             .collect();
-                        scored.push(Scored { hypothesis: h, center, matches });
+                        scored.push(Scored { hypothesis: h, center, matches, bases: 1 << k.min(63) });
                     }
                 }
             }
@@ -390,10 +403,38 @@ impl<'m> Localizer<'m> {
                 .cmp(&a.hypothesis.inliers.len())
                 .then(a.hypothesis.chance_log10.total_cmp(&b.hypothesis.chance_log10))
         });
-        let nfa = |s: &Scored| budget + s.hypothesis.chance_log10;
         let best = &scored[0];
-        let best_nfa = nfa(best);
-        if best_nfa > cfg.max_false_alarm_log10 {
+        // The best pose's chance of matching by accident, with the rate measured around it where
+        // the structure makes accidents likelier than the density model says, at three
+        // tolerances (chance matches spread over the whole tolerance disc, true ones crowd its
+        // centre), the best of the three paying for the choice.
+        let t = best.hypothesis.transform;
+        let (pts, dirs) = self.map.points_near(&t, eye.field());
+        let local = local_chance_rate(eye, MapPoints { points: &pts, directions: &dirs }, &t, &cfg.verify);
+        let p_full = local.max(model_chance_rate(eye, &cfg.verify));
+        let distances: Vec<f64> = match t.inverse() {
+            Some(inv) => best
+                .matches
+                .iter()
+                .map(|(e, m)| {
+                    let q = inv.apply(*m);
+                    (q[0] - e[0]).hypot(q[1] - e[1])
+                })
+                .collect(),
+            None => Vec::new(),
+        };
+        let tau = cfg.verify.inlier_tolerance_px;
+        let best_nfa = [0.5, 0.7, 1.0]
+            .iter()
+            .map(|f| {
+                let k = distances.iter().filter(|&&d| d <= f * tau).count();
+                let p = (p_full * f * f).min(1.0);
+                budget + 3f64.log10() + chance_log10(k, best.hypothesis.tested, p)
+            })
+            .fold(f64::INFINITY, f64::min);
+        // Weak evidence needs a second, independent basis to have pointed at the same pose.
+        let supported = best.bases.count_ones() >= 2;
+        if best_nfa > cfg.max_false_alarm_log10 || (best_nfa > cfg.unsupported_false_alarm_log10 && !supported) {
             return Localization::NotFound(NotFoundReason::NotVerified {
                 best_inliers: best.hypothesis.inliers.len(),
                 best_false_alarm_log10: best_nfa,
@@ -425,6 +466,9 @@ impl<'m> Localizer<'m> {
         })
     }
 }
+
+/// Poses whose centres lie this close are taken as the same when a basis points at them, px.
+const SAME_POSE_PX: f64 = 8.0;
 
 fn eye_center(field: (u32, u32)) -> [f64; 2] {
     [(field.0 as f64 - 1.0) / 2.0, (field.1 as f64 - 1.0) / 2.0]
