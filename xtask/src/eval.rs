@@ -282,6 +282,14 @@ pub fn run(root: &Path, opts: &EvalOptions) -> Result<()> {
         "## Time per eye-point, one thread, features to decision ({} eye-points)\n\nmedian {:.2} ms, p95 {:.2} ms; of which corner detection median {:.2} ms.\n\n",
         timing.n, timing.median_ms, timing.p95_ms, timing.features_median_ms
     ));
+    let n = records.len().max(1) as f64;
+    md.push_str(&format!(
+        "Work per eye-point (main pass, mean): {:.0} corners, {:.0} bins and {:.0} index entries visited, {:.1} verifications.\n\n",
+        records.iter().map(|r| r.trace.eye_features as f64).sum::<f64>() / n,
+        records.iter().map(|r| r.trace.stats.bins as f64).sum::<f64>() / n,
+        records.iter().map(|r| r.trace.stats.entries as f64).sum::<f64>() / n,
+        records.iter().map(|r| r.trace.verifications as f64).sum::<f64>() / n,
+    ));
     md.push_str(&class_table(&records, k0 - 1));
     md.push_str(&miss_reasons(&records, k0 - 1));
     md.push_str(&predicted_vs_observed(&records, k0 - 1));

@@ -174,9 +174,9 @@ pub struct VoteConfig {
     pub voting_k: f64,
     /// Orientation-key tolerance, degrees. Default 4.0.
     pub orientation_tolerance_deg: f64,
-    /// Fewest votes for a candidate. Default 4.
+    /// Fewest votes for a candidate. Default 3.
     pub min_votes: u32,
-    /// Candidates returned per basis, most votes first. Default 4.
+    /// Candidates returned per basis, most votes first. Default 8.
     pub max_candidates: usize,
 }
 

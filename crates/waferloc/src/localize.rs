@@ -279,8 +279,14 @@ impl<'m> Localizer<'m> {
             for order in [(e1, e2), (e2, e1)] {
                 votes.clear();
                 self.map.index().vote(&corners, order, filter.as_deref(), &cfg.vote, &mut trace.stats, &mut votes);
+                let top = votes.first().map_or(0, |v| v.votes);
                 for v in &votes {
                     any_candidate = true;
+                    // Candidates far behind this basis's best are rarely right; they cost a
+                    // verification each.
+                    if 2 * v.votes < top {
+                        continue;
+                    }
                     let Some((m1, m2)) = self.map.index().basis_points(v.basis) else { continue };
                     let (c1, c2) = (&corners[order.0], &corners[order.1]);
                     let Some(initial) =
@@ -288,6 +294,11 @@ impl<'m> Localizer<'m> {
                     else {
                         continue;
                     };
+                    // A pose at a scale the map does not serve is no answer: skip it unverified.
+                    let s0 = initial.scale();
+                    if s0 < s_lo * 0.97 || s0 > s_hi * 1.03 {
+                        continue;
+                    }
                     let center = initial.apply(eye_center(field));
                     // A basis's pose is only as good as its two points: a few px at the centre.
                     if let Some(s) = scored.iter_mut().find(|s| dist(s.center, center) <= SAME_POSE_PX) {
