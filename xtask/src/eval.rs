@@ -437,23 +437,30 @@ fn predicted_vs_observed(records: &[Record], k: usize) -> String {
         records.iter().filter_map(|r| r.trace.answers[k].found()).map(|f| 10f64.powf(f.false_alarm_log10)).sum();
     let observed = records.iter().filter(|r| r.outcomes[k].0 == Outcome::FalseAlarm).count();
     let found = records.iter().filter(|r| r.trace.answers[k].found().is_some()).count();
-    let mut hit_nfa: Vec<f64> = Vec::new();
-    let mut fa_nfa: Vec<f64> = Vec::new();
+    let (mut hit_nfa, mut fa_nfa, mut hit_rms, mut fa_rms) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for r in records {
         if let Some(f) = r.trace.answers[k].found() {
             if r.outcomes[k].0 == Outcome::Hit {
-                hit_nfa.push(f.false_alarm_log10)
+                hit_nfa.push(f.false_alarm_log10);
+                hit_rms.push(f.rms_px);
             } else {
-                fa_nfa.push(f.false_alarm_log10)
+                fa_nfa.push(f.false_alarm_log10);
+                fa_rms.push(f.rms_px);
             }
         }
     }
     let q = |v: &mut Vec<f64>| {
-        format!("min {:.1}, median {:.1}, max {:.1}", quantile(v, 0.0), quantile(v, 0.5), quantile(v, 1.0))
+        format!(
+            "min {:.2}, median {:.2}, p95 {:.2}, max {:.2}",
+            quantile(v, 0.0),
+            quantile(v, 0.5),
+            quantile(v, 0.95),
+            quantile(v, 1.0)
+        )
     };
     format!(
-        "## False alarms: predicted by the test vs observed\n\nSum over the {found} answers found of the expected false alarms the test assigned: {predicted:.3e}; observed false alarms: {observed}.\nlog10 expected false alarms of hits: {}; of false alarms: {}.\n\n",
-        q(&mut hit_nfa), q(&mut fa_nfa)
+        "## False alarms: predicted by the test vs observed\n\nSum over the {found} answers found of the expected false alarms the test assigned: {predicted:.3e}; observed false alarms: {observed}.\nlog10 expected false alarms of hits: {}; of false alarms: {}.\nInlier RMS residual (px) of hits: {}; of false alarms: {}.\n\n",
+        q(&mut hit_nfa), q(&mut fa_nfa), q(&mut hit_rms), q(&mut fa_rms)
     )
 }
 

@@ -35,9 +35,6 @@ pub struct LocalizerConfig {
     pub ambiguity_ratio: f64,
     /// Poses whose centres differ by more than this are distinct, map px. Default 3.
     pub distinct_px: f64,
-    /// A pose pointed at by one basis only needs log10 expected false alarms of at most this;
-    /// from two bases, `max_false_alarm_log10` suffices. Default −60.
-    pub unsupported_false_alarm_log10: f64,
     /// Stop early once a pose has been accepted with log10 false alarms at most this
     /// (and at least two bases have been tried). Default −60.
     pub early_stop_log10: f64,
@@ -54,7 +51,6 @@ impl Default for LocalizerConfig {
             hypotheses_per_verification: 20.0,
             ambiguity_ratio: 0.85,
             distinct_px: 3.0,
-            unsupported_false_alarm_log10: -60.0,
             early_stop_log10: -60.0,
         }
     }
@@ -93,7 +89,6 @@ impl LocalizerConfig {
         for (f, x) in [
             ("max_false_alarm_log10", self.max_false_alarm_log10),
             ("early_stop_log10", self.early_stop_log10),
-            ("unsupported_false_alarm_log10", self.unsupported_false_alarm_log10),
             ("hypotheses_per_verification", self.hypotheses_per_verification),
             ("ambiguity_ratio", self.ambiguity_ratio),
             ("distinct_px", self.distinct_px),
@@ -209,8 +204,6 @@ struct Scored {
     hypothesis: Hypothesis,
     center: [f64; 2],
     matches: Vec<([f64; 2], [f64; 2])>,
-    /// The bases (bit k for basis k) whose votes led to this pose: independent support.
-    bases: u64,
 }
 
 impl<'m> Localizer<'m> {
@@ -301,8 +294,7 @@ impl<'m> Localizer<'m> {
                     }
                     let center = initial.apply(eye_center(field));
                     // A basis's pose is only as good as its two points: a few px at the centre.
-                    if let Some(s) = scored.iter_mut().find(|s| dist(s.center, center) <= SAME_POSE_PX) {
-                        s.bases |= 1 << k.min(63);
+                    if scored.iter().any(|s| dist(s.center, center) <= SAME_POSE_PX) {
                         continue; // Already verified this pose.
                     }
                     let (map_pts, map_dirs) = self.map.points_near(&initial, field);
@@ -319,8 +311,7 @@ impl<'m> Localizer<'m> {
                         if region.is_some_and(|r| !r.grown(cfg.distinct_px).contains(center)) {
                             continue;
                         }
-                        if let Some(s) = scored.iter_mut().find(|s| dist(s.center, center) <= cfg.distinct_px) {
-                            s.bases |= 1 << k.min(63);
+                        if scored.iter().any(|s| dist(s.center, center) <= cfg.distinct_px) {
                             continue;
                         }
                         let matches = h
@@ -328,7 +319,7 @@ impl<'m> Localizer<'m> {
                             .iter()
                             .map(|&(e, m)| (eye_features.points()[e as usize], map_pts[m as usize]))
                             .collect();
-                        scored.push(Scored { hypothesis: h, center, matches, bases: 1 << k.min(63) });
+                        scored.push(Scored { hypothesis: h, center, matches });
                     }
                 }
             }
@@ -443,9 +434,7 @@ impl<'m> Localizer<'m> {
                 budget + 3f64.log10() + chance_log10(k, best.hypothesis.tested, p)
             })
             .fold(f64::INFINITY, f64::min);
-        // Weak evidence needs a second, independent basis to have pointed at the same pose.
-        let supported = best.bases.count_ones() >= 2;
-        if best_nfa > cfg.max_false_alarm_log10 || (best_nfa > cfg.unsupported_false_alarm_log10 && !supported) {
+        if best_nfa > cfg.max_false_alarm_log10 {
             return Localization::NotFound(NotFoundReason::NotVerified {
                 best_inliers: best.hypothesis.inliers.len(),
                 best_false_alarm_log10: best_nfa,
