@@ -461,6 +461,14 @@ fn predicted_vs_observed(records: &[Record], k: usize) -> String {
     format!(
         "## False alarms: predicted by the test vs observed\n\nSum over the {found} answers found of the expected false alarms the test assigned: {predicted:.3e}; observed false alarms: {observed}.\nlog10 expected false alarms of hits: {}; of false alarms: {}.\nInlier RMS residual (px) of hits: {}; of false alarms: {}.\n\n",
         q(&mut hit_nfa), q(&mut fa_nfa), q(&mut hit_rms), q(&mut fa_rms)
+    ) + &format!(
+        "Hits whose log10 expected false alarms exceed −40, −50, −60 (what a stricter threshold would cost): {}, {}, {}; false alarms: {}, {}, {}.\n\n",
+        hit_nfa.iter().filter(|&&v| v > -40.0).count(),
+        hit_nfa.iter().filter(|&&v| v > -50.0).count(),
+        hit_nfa.iter().filter(|&&v| v > -60.0).count(),
+        fa_nfa.iter().filter(|&&v| v > -40.0).count(),
+        fa_nfa.iter().filter(|&&v| v > -50.0).count(),
+        fa_nfa.iter().filter(|&&v| v > -60.0).count(),
     )
 }
 

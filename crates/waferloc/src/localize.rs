@@ -24,7 +24,7 @@ pub struct LocalizerConfig {
     /// Bases tried, at most (1–8 in the paper's sense; each is voted in both orders). Default 8.
     pub max_bases: usize,
     /// Accept a pose when log10 of its expected number of false alarms is at most this.
-    /// Default −25: the Binomial chance model is optimistic on Manhattan layouts, whose
+    /// Default −30: the Binomial chance model is optimistic on Manhattan layouts, whose
     /// rectangles match themselves turned by 180°; the eval shows where hits and false alarms lie.
     pub max_false_alarm_log10: f64,
     /// Hypotheses counted per verification in the false-alarm budget (the freedom RANSAC and
@@ -47,7 +47,7 @@ impl Default for LocalizerConfig {
             vote: VoteConfig::default(),
             verify: VerifyConfig::default(),
             max_bases: 8,
-            max_false_alarm_log10: -25.0,
+            max_false_alarm_log10: -30.0,
             hypotheses_per_verification: 20.0,
             ambiguity_ratio: 0.85,
             distinct_px: 3.0,
