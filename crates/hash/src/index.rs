@@ -342,6 +342,37 @@ impl HashIndex {
         Ok(Self { config, keys, grid, points, orientations, bisectors, bases, basis_zkey, bin_start, entries })
     }
 
+    /// Checks the invariants that voting relies on (for an index read from a file): every offset
+    /// and id in range, bins in order, the key space the config's. `Err` says what is wrong.
+    pub fn check(&self) -> Result<(), String> {
+        self.config.validate().map_err(|e| e.to_string())?;
+        if self.keys != self.config.key_space() {
+            return Err("key space does not match the index config".into());
+        }
+        if self.bin_start.len() != self.keys.len() + 1 {
+            return Err(format!("{} bin offsets for {} bins", self.bin_start.len(), self.keys.len()));
+        }
+        if self.bin_start.windows(2).any(|w| w[0] > w[1])
+            || self.bin_start.last().copied() != Some(self.entries.len() as u32)
+        {
+            return Err("bin offsets out of order or out of range".into());
+        }
+        let n = self.points.len();
+        if self.orientations.len() != n || self.bisectors.len() != n {
+            return Err("per-feature arrays differ in length".into());
+        }
+        if self.basis_zkey.len() != self.bases.len() || self.basis_zkey.windows(2).any(|w| w[0] > w[1]) {
+            return Err("basis keys missing or out of order".into());
+        }
+        if self.bases.iter().any(|b| b.p1 as usize >= n || b.p2 as usize >= n) {
+            return Err("a basis names a feature that does not exist".into());
+        }
+        if self.entries.iter().any(|&e| e as usize >= self.bases.len()) {
+            return Err("an entry names a basis that does not exist".into());
+        }
+        Ok(())
+    }
+
     /// The configuration it was built with.
     pub fn config(&self) -> &IndexConfig {
         &self.config

@@ -212,6 +212,30 @@ impl<T> LinearQuadtree<T> {
         self.items.is_empty()
     }
 
+    /// Checks that keys match positions and are sorted (for a tree read from a file).
+    pub fn check(&self) -> Result<(), String> {
+        if self.keys.len() != self.items.len() {
+            return Err("keys and items differ in length".into());
+        }
+        if self.keys.windows(2).any(|w| w[0] > w[1]) {
+            return Err("keys out of order".into());
+        }
+        if self
+            .items
+            .iter()
+            .zip(&self.keys)
+            .any(|((p, _), &k)| !(p[0].is_finite() && p[1].is_finite()) || self.grid.key(*p) != k)
+        {
+            return Err("a key does not match its position".into());
+        }
+        Ok(())
+    }
+
+    /// The payloads, in key order.
+    pub fn payloads(&self) -> impl Iterator<Item = &T> {
+        self.items.iter().map(|(_, t)| t)
+    }
+
     /// Every item whose position lies in `region` (exactly: cells are visited, positions filtered).
     pub fn query<'a>(&'a self, region: &Region) -> impl Iterator<Item = &'a ([f64; 2], T)> + 'a {
         let r = *region;

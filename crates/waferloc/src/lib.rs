@@ -26,9 +26,11 @@
 
 mod localize;
 mod map;
+mod mapfile;
 
 pub use localize::{Found, Localization, Localizer, LocalizerConfig, NotFoundReason, Trace};
 pub use map::{MapConfig, WaferMap};
+pub use mapfile::{MapFileError, FORMAT_VERSION, MAGIC};
 pub use waferloc_features::{detect_corners, Corner, DetectorConfig, GrayImage};
 pub use waferloc_hash::{Binning, IndexConfig, MemoryAccount, VoteConfig, VoteStats};
 pub use waferloc_quadtree::Region;
@@ -57,6 +59,9 @@ pub enum Error {
     /// The map has no pixels.
     #[error("the map is empty (0 px wide or high)")]
     EmptyMap,
+    /// A map file could not be read or written.
+    #[error(transparent)]
+    MapFile(#[from] MapFileError),
     /// The region has a NaN or infinite bound.
     #[error("the expected region has a NaN or infinite bound")]
     InvalidRegion,

@@ -99,6 +99,25 @@ impl WaferMap {
         Ok(Self { width, height, pixel_size_um, config: config.clone(), features, index, tree })
     }
 
+    /// Checks the invariants localization relies on (for a map read from a file).
+    pub(crate) fn check(&self) -> Result<(), String> {
+        if self.width == 0 || self.height == 0 {
+            return Err("empty map".into());
+        }
+        if !(self.pixel_size_um.is_finite() && self.pixel_size_um > 0.0) {
+            return Err(format!("pixel size {} µm", self.pixel_size_um));
+        }
+        self.index.check()?;
+        self.tree.check()?;
+        if self.index.points().len() != self.features.len() || self.tree.len() != self.features.len() {
+            return Err("features, index and quadtree disagree on the number of features".into());
+        }
+        if self.tree.payloads().any(|&i| i as usize >= self.features.len()) {
+            return Err("the quadtree names a feature that does not exist".into());
+        }
+        Ok(())
+    }
+
     /// Width, px.
     pub fn width(&self) -> u32 {
         self.width
