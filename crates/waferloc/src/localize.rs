@@ -204,6 +204,11 @@ struct Scored {
     hypothesis: Hypothesis,
     center: [f64; 2],
     matches: Vec<([f64; 2], [f64; 2])>,
+    /// log10 chance of this pose by accident (measured rate, best tolerance), once computed:
+    /// `decide` runs after every basis and the best pose rarely changes.
+    chance_log10: Option<f64>,
+    /// The lattice repeats of this pose, once computed.
+    repeats: Option<Vec<[f64; 4]>>,
 }
 
 impl<'m> Localizer<'m> {
@@ -319,7 +324,7 @@ impl<'m> Localizer<'m> {
                             .iter()
                             .map(|&(e, m)| (eye_features.points()[e as usize], map_pts[m as usize]))
                             .collect();
-                        scored.push(Scored { hypothesis: h, center, matches });
+                        scored.push(Scored { hypothesis: h, center, matches, chance_log10: None, repeats: None });
                     }
                 }
             }
@@ -382,6 +387,39 @@ impl<'m> Localizer<'m> {
         out
     }
 
+    /// log10 of the chance that `s` matched by accident, before the count of hypotheses: the
+    /// Binomial tail with the per-point rate measured around the pose where the structure makes
+    /// accidents likelier than the density model says, at three tolerances (chance matches spread
+    /// over the whole tolerance disc, true ones crowd its centre), the best of the three paying
+    /// for the choice.
+    fn chance_by_accident(&self, s: &Scored, eye: &EyeFeatures) -> f64 {
+        let cfg = &self.config;
+        let t = s.hypothesis.transform;
+        let (pts, dirs) = self.map.points_near(&t, eye.field());
+        let local = local_chance_rate(eye, MapPoints { points: &pts, directions: &dirs }, &t, &cfg.verify);
+        let p_full = local.max(model_chance_rate(eye, &cfg.verify));
+        let distances: Vec<f64> = match t.inverse() {
+            Some(inv) => s
+                .matches
+                .iter()
+                .map(|(e, m)| {
+                    let q = inv.apply(*m);
+                    (q[0] - e[0]).hypot(q[1] - e[1])
+                })
+                .collect(),
+            None => Vec::new(),
+        };
+        let tau = cfg.verify.inlier_tolerance_px;
+        [0.5, 0.7, 1.0]
+            .iter()
+            .map(|f| {
+                let k = distances.iter().filter(|&&d| d <= f * tau).count();
+                let p = (p_full * f * f).min(1.0);
+                3f64.log10() + chance_log10(k, s.hypothesis.tested, p)
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+
     fn decide(
         &self,
         scored: &mut [Scored],
@@ -405,49 +443,34 @@ impl<'m> Localizer<'m> {
                 .cmp(&a.hypothesis.inliers.len())
                 .then(a.hypothesis.chance_log10.total_cmp(&b.hypothesis.chance_log10))
         });
+        if scored[0].chance_log10.is_none() {
+            scored[0].chance_log10 = Some(self.chance_by_accident(&scored[0], eye));
+        }
         let best = &scored[0];
-        // The best pose's chance of matching by accident, with the rate measured around it where
-        // the structure makes accidents likelier than the density model says, at three
-        // tolerances (chance matches spread over the whole tolerance disc, true ones crowd its
-        // centre), the best of the three paying for the choice.
-        let t = best.hypothesis.transform;
-        let (pts, dirs) = self.map.points_near(&t, eye.field());
-        let local = local_chance_rate(eye, MapPoints { points: &pts, directions: &dirs }, &t, &cfg.verify);
-        let p_full = local.max(model_chance_rate(eye, &cfg.verify));
-        let distances: Vec<f64> = match t.inverse() {
-            Some(inv) => best
-                .matches
-                .iter()
-                .map(|(e, m)| {
-                    let q = inv.apply(*m);
-                    (q[0] - e[0]).hypot(q[1] - e[1])
-                })
-                .collect(),
-            None => Vec::new(),
-        };
-        let tau = cfg.verify.inlier_tolerance_px;
-        let best_nfa = [0.5, 0.7, 1.0]
-            .iter()
-            .map(|f| {
-                let k = distances.iter().filter(|&&d| d <= f * tau).count();
-                let p = (p_full * f * f).min(1.0);
-                budget + 3f64.log10() + chance_log10(k, best.hypothesis.tested, p)
-            })
-            .fold(f64::INFINITY, f64::min);
+        let best_nfa = budget + best.chance_log10.unwrap_or(0.0);
         if best_nfa > cfg.max_false_alarm_log10 {
             return Localization::NotFound(NotFoundReason::NotVerified {
                 best_inliers: best.hypothesis.inliers.len(),
                 best_false_alarm_log10: best_nfa,
             });
         }
-        let rivals: Vec<&Scored> = scored[1..]
+        let rivals: Vec<[f64; 4]> = scored[1..]
             .iter()
             .filter(|s| s.hypothesis.inliers.len() as f64 >= cfg.ambiguity_ratio * best.hypothesis.inliers.len() as f64)
+            .map(|s| s.hypothesis.transform.to_array())
             .collect();
-        let repeats = if rivals.is_empty() { self.repeats(best, eye) } else { Vec::new() };
+        let repeats = if rivals.is_empty() {
+            if scored[0].repeats.is_none() {
+                scored[0].repeats = Some(self.repeats(&scored[0], eye));
+            }
+            scored[0].repeats.clone().unwrap_or_default()
+        } else {
+            Vec::new()
+        };
+        let best = &scored[0];
         if !rivals.is_empty() || !repeats.is_empty() {
             let mut candidates = vec![best.hypothesis.transform.to_array()];
-            candidates.extend(rivals.iter().map(|s| s.hypothesis.transform.to_array()));
+            candidates.extend(rivals);
             candidates.extend(repeats);
             return Localization::Ambiguous { candidates };
         }
