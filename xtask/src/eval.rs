@@ -50,6 +50,11 @@ enum Outcome {
     CorrectRejection,
 }
 
+/// |a − b| in degrees, on the circle.
+fn angle_error_deg(a: f64, b: f64) -> f64 {
+    ((a - b + 540.0).rem_euclid(360.0) - 180.0).abs()
+}
+
 fn score(truth: &EyeTruth, answer: &Localization, eye_size: (u32, u32)) -> (Outcome, Option<f64>) {
     let c = [(eye_size.0 as f64 - 1.0) / 2.0, (eye_size.1 as f64 - 1.0) / 2.0];
     match (answer.found(), truth.transform) {
@@ -57,7 +62,7 @@ fn score(truth: &EyeTruth, answer: &Localization, eye_size: (u32, u32)) -> (Outc
             let truth_center = [t[0] * c[0] - t[1] * c[1] + t[2], t[1] * c[0] + t[0] * c[1] + t[3]];
             let err = (f.center[0] - truth_center[0]).hypot(f.center[1] - truth_center[1]);
             let ta = t[1].atan2(t[0]).to_degrees();
-            let da = ((f.angle_deg - ta + 540.0).rem_euclid(360.0) - 180.0).abs();
+            let da = angle_error_deg(f.angle_deg, ta);
             let ts = t[0].hypot(t[1]);
             let ds = (f.scale / ts - 1.0).abs();
             if err <= 2.0 && da <= 1.0 && ds <= 0.01 {
@@ -228,7 +233,7 @@ pub fn run(root: &Path, opts: &EvalOptions) -> Result<()> {
         {
             pos.push(e);
             let ta = t[1].atan2(t[0]).to_degrees();
-            ang.push(((f.angle_deg - ta + 540.0).rem_euclid(360.0) - 180.0).abs());
+            ang.push(angle_error_deg(f.angle_deg, ta));
             scl.push((f.scale / t[0].hypot(t[1]) - 1.0).abs());
         }
     }

@@ -122,6 +122,15 @@ fn answer_json(file: &Path, answer: &Localization, seconds: f64, pixel_size_um: 
     v
 }
 
+/// The answer line of an eye-point that could not be read or localized: the batch goes on.
+fn error_json(file: &Path, message: &str, seconds: f64) -> serde_json::Value {
+    json!({
+        "file": file.display().to_string(), "found": false, "status": "error", "error": message,
+        "transform": null, "center": null, "angle_deg": null, "scale": null,
+        "inliers": 0, "rms_px": null, "seconds": seconds,
+    })
+}
+
 fn main() -> std::process::ExitCode {
     match run(Cli::parse()) {
         Ok(()) => std::process::ExitCode::SUCCESS,
@@ -177,12 +186,8 @@ fn run(cli: Cli) -> Result<()> {
                 let seconds = t.elapsed().as_secs_f64();
                 let value = match answer {
                     Ok(Ok(a)) => answer_json(eye, &a, seconds, wafer.pixel_size_um()),
-                    Ok(Err(e)) => {
-                        json!({"file": eye.display().to_string(), "found": false, "status": "error", "error": e.to_string(), "transform": null, "center": null, "angle_deg": null, "scale": null, "inliers": 0, "rms_px": null, "seconds": seconds})
-                    }
-                    Err(e) => {
-                        json!({"file": eye.display().to_string(), "found": false, "status": "error", "error": format!("{e:#}"), "transform": null, "center": null, "angle_deg": null, "scale": null, "inliers": 0, "rms_px": null, "seconds": seconds})
-                    }
+                    Ok(Err(e)) => error_json(eye, &e.to_string(), seconds),
+                    Err(e) => error_json(eye, &format!("{e:#}"), seconds),
                 };
                 if json {
                     writeln!(out, "{value}")?;

@@ -218,17 +218,12 @@ impl Wafer {
         let cfg = &self.config;
         let layout = if truth.present { &self.layout } else { &self.elsewhere };
         let rects = layout.rects_in(&pose.footprint(cfg.eye_size.0, cfg.eye_size.1).grown(8.0));
-        let mut img =
-            render::render(&rects, &pose, cfg.eye_size, &cfg.optics, &truth.variation.process, layout_seed(layout));
+        let mut img = render::render(&rects, &pose, cfg.eye_size, &cfg.optics, &truth.variation.process, layout.seed());
         let mut rng = ChaCha8Rng::seed_from_u64(sub_seed(cfg.seed, &[101, index]));
         let pixels =
             variation::apply_image_variation(&cfg.variation, &mut truth.variation, &mut img, cfg.eye_size, &mut rng);
         EyePoint { width: cfg.eye_size.0, height: cfg.eye_size.1, pixels, truth }
     }
-}
-
-fn layout_seed(layout: &Layout) -> u64 {
-    layout.seed()
 }
 
 /// The class an eye-point mostly sees, from a 16 × 16 grid of samples over its field: blank when
