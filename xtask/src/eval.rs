@@ -11,7 +11,8 @@ use serde::Serialize;
 use waferloc::{GrayImage, Localization, Localizer, LocalizerConfig, MapConfig, Trace, WaferMap};
 use waferloc_synth::{EyeTruth, SynthConfig, VariationConfig, VariationKind, Wafer};
 
-use crate::{draw, progress, report};
+use crate::{progress, report};
+use waferloc_picture as draw;
 
 /// What an eval run does.
 pub struct EvalOptions {
@@ -129,7 +130,7 @@ fn run_pass(wafer: &Wafer, localizer: &Localizer, eyes: u64, label: &str) -> Res
         .map(|i| -> Result<Record> {
             let eye = wafer.eye_point(i);
             let img = GrayImage::from_u8(eye.width, eye.height, &eye.pixels)?;
-            let trace = localizer.trace(&img, None)?;
+            let trace = localizer.trace(&img, &waferloc::Prior::default())?;
             let outcomes = trace.answers.iter().map(|a| score(&eye.truth, a, size)).collect();
             bar.inc(1);
             Ok(Record { truth: eye.truth, trace, outcomes })
@@ -406,7 +407,11 @@ fn miss_reasons(records: &[Record], k: usize) -> String {
     for r in records.iter().filter(|r| r.truth.locatable() && r.outcomes[k].0 == Outcome::Miss) {
         let key = match &r.trace.answers[k] {
             Localization::Ambiguous { .. } => "ambiguous".to_string(),
-            Localization::NotFound(waferloc::NotFoundReason::NotVerified { best_inliers, best_false_alarm_log10 }) => {
+            Localization::NotFound(waferloc::NotFoundReason::NotVerified {
+                best_inliers,
+                best_false_alarm_log10,
+                ..
+            }) => {
                 let band = match best_inliers {
                     0 => "no candidate verified".to_string(),
                     n => format!(

@@ -168,20 +168,28 @@ pub fn picture(out: &Path, seed: u64, index: u64, variation: VariationConfig) ->
     let eye_img = GrayImage::from_u8(eye.width, eye.height, &eye.pixels)?;
     let eye_corners = detect_corners(&eye_img, &cfg)?;
     let k = 3u32;
-    let big =
-        crate::draw::resized(&crate::draw::grey(eye.width, eye.height, &eye.pixels), eye.width * k, eye.height * k);
-    let mut rgb = crate::draw::to_rgb(&big);
+    let big = waferloc_picture::resized(
+        &waferloc_picture::grey(eye.width, eye.height, &eye.pixels),
+        eye.width * k,
+        eye.height * k,
+    );
+    let mut rgb = waferloc_picture::to_rgb(&big);
     let kf = k as f64;
     for c in &map_corners {
         let p = to_eye(t, [c.x as f64 + x0 as f64, c.y as f64 + y0 as f64]);
-        crate::draw::cross(&mut rgb, [(p[0] + 0.5) * kf - 0.5, (p[1] + 0.5) * kf - 0.5], 4.0, crate::draw::YELLOW);
+        waferloc_picture::cross(
+            &mut rgb,
+            [(p[0] + 0.5) * kf - 0.5, (p[1] + 0.5) * kf - 0.5],
+            4.0,
+            waferloc_picture::YELLOW,
+        );
     }
     for c in &eye_corners {
         let p = [(c.x as f64 + 0.5) * kf - 0.5, (c.y as f64 + 0.5) * kf - 0.5];
-        crate::draw::polygon(
+        waferloc_picture::polygon(
             &mut rgb,
             &[[p[0] - 3.0, p[1] - 3.0], [p[0] + 3.0, p[1] - 3.0], [p[0] + 3.0, p[1] + 3.0], [p[0] - 3.0, p[1] + 3.0]],
-            crate::draw::CYAN,
+            waferloc_picture::CYAN,
         );
     }
     eprintln!("{} eye corners, {} map corners", eye_corners.len(), map_corners.len());

@@ -2,11 +2,12 @@
 //!
 //! - `synth`: write a synthetic dataset (BRIEF §4) and its contact sheet;
 //! - `features`: corner repeatability and accuracy per variation;
-//! - `eval`: the main job — localization rates, errors and times on the synthetic wafer.
+//! - `eval`: the main job — localization rates, errors and times on the synthetic wafer;
+//! - `fixtures`: rewrite the small checked-in dataset in `fixtures/` that the CLI tests use.
 
-mod draw;
 mod eval;
 mod features;
+mod fixtures;
 mod progress;
 mod report;
 mod synth;
@@ -70,6 +71,8 @@ enum Task {
         #[arg(long)]
         diagnose: Option<u64>,
     },
+    /// Rewrite fixtures/: a 1024 × 768 map, 8 eye-points with truth, and the map as 4 tiles with a manifest.
+    Fixtures,
     /// Measure corner repeatability and accuracy per variation; writes the table into docs/BENCHMARKS.md.
     Features {
         /// Dataset seed.
@@ -123,7 +126,7 @@ fn main() -> Result<()> {
             if eyes == 0 {
                 bail!("--eyes must be at least 1");
             }
-            synth::write_dataset(&out, SynthConfig { seed, map_size, ..SynthConfig::default() }, eyes)
+            synth::write_dataset(&out, SynthConfig { seed, map_size, ..SynthConfig::default() }, eyes, true)
         }
         Task::Eval { seed, map_size, diagnose: Some(n), variation, .. } => eval::diagnose(
             &eval::EvalOptions { seed, eyes: 0, map_size, side_eyes: 0, timing_eyes: 0, gate: None, variation },
@@ -156,5 +159,6 @@ fn main() -> Result<()> {
             waferloc_synth::VariationConfig::clean(),
         ),
         Task::Features { seed, eyes, picture: None } => features::run(&project_root(), seed, eyes),
+        Task::Fixtures => fixtures::write(&project_root()),
     }
 }

@@ -9,11 +9,11 @@ use image::{GrayImage, RgbImage};
 use rayon::prelude::*;
 use waferloc_synth::{EyePoint, SynthConfig, Wafer};
 
-use crate::draw;
 use crate::progress;
+use waferloc_picture as draw;
 
-/// Writes `map.png`, `eyes/NNNNNN.png`, `truth.jsonl`, `meta.json` and `contact-sheet.png`.
-pub fn write_dataset(out: &Path, config: SynthConfig, eyes: u64) -> Result<()> {
+/// Writes `map.png`, `eyes/NNNNNN.png`, `truth.jsonl`, `meta.json` and, with `sheet`, `contact-sheet.png`.
+pub fn write_dataset(out: &Path, config: SynthConfig, eyes: u64, sheet: bool) -> Result<()> {
     fs::create_dir_all(out.join("eyes")).with_context(|| format!("creating {}", out.join("eyes").display()))?;
     let wafer = Wafer::new(config.clone());
     let (mw, mh) = config.map_size;
@@ -39,9 +39,14 @@ pub fn write_dataset(out: &Path, config: SynthConfig, eyes: u64) -> Result<()> {
     }
     let meta = serde_json::json!({ "generator": "waferloc-synth", "eyes": eyes, "config": config });
     fs::write(out.join("meta.json"), serde_json::to_string_pretty(&meta)?)?;
-    let sheet = contact_sheet(&wafer, &map, 12.min(eyes));
-    sheet.save(out.join("contact-sheet.png"))?;
-    eprintln!("wrote {} eye-points, truth.jsonl, meta.json, contact-sheet.png to {}", eyes, out.display());
+    if sheet {
+        contact_sheet(&wafer, &map, 12.min(eyes)).save(out.join("contact-sheet.png"))?;
+    }
+    eprintln!(
+        "wrote {eyes} eye-points, truth.jsonl, meta.json{} to {}",
+        if sheet { ", contact-sheet.png" } else { "" },
+        out.display()
+    );
     Ok(())
 }
 

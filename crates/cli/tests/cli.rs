@@ -1,120 +1,384 @@
-//! End-to-end tests of the `waferloc` binary on a small synthetic wafer written to a temp folder.
+//! End-to-end tests of the `waferloc` binary on the checked-in `fixtures/` (written by
+//! `cargo xtask fixtures`): build from an image and from tiles, info, locate in both formats with
+//! priors and overlays, serve, and each kind of bad input.
 
 #![allow(clippy::unwrap_used)]
 
+use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::process::{Command, Output, Stdio};
 
-use waferloc_synth::{SynthConfig, VariationConfig, VariationKind, Wafer};
+use serde_json::Value;
 
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_waferloc"))
 }
 
-fn save(path: &Path, w: u32, h: u32, px: Vec<u8>) {
-    image::GrayImage::from_raw(w, h, px).expect("size").save(path).expect("write png");
+fn fixtures() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures")
 }
 
-/// An eye-point file with its truth transform.
-type Eye = (PathBuf, Option<[f64; 4]>);
-
-fn dataset() -> (PathBuf, Vec<Eye>) {
-    let dir = std::env::temp_dir().join(format!("waferloc-cli-test-{}", std::process::id()));
+/// A fresh folder for one test's outputs.
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("waferloc-cli-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
-    let v =
-        VariationConfig { enabled: vec![VariationKind::Rotation, VariationKind::Inversion], ..VariationConfig::full() };
-    let wafer = Wafer::new(SynthConfig { seed: 5, map_size: (1024, 1024), variation: v, ..SynthConfig::default() });
-    save(&dir.join("map.png"), 1024, 1024, wafer.render_map(0, 0, 1024, 1024));
-    let eyes = (0..6)
-        .map(|i| {
-            let e = wafer.eye_point(i);
-            let p = dir.join(format!("eye{i}.png"));
-            save(&p, e.width, e.height, e.pixels);
-            (p, e.truth.transform)
-        })
-        .collect();
-    (dir, eyes)
+    dir
 }
 
-#[test]
-fn build_info_locate_and_bad_inputs() {
-    let (dir, eyes) = dataset();
+/// The fixture eye-points with their truth centres (None: off the map).
+fn eyes() -> Vec<(PathBuf, Option<[f64; 2]>)> {
+    std::fs::read_to_string(fixtures().join("truth.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let t: Value = serde_json::from_str(l).unwrap();
+            let centre = t["transform"].as_array().map(|a| {
+                let v: Vec<f64> = a.iter().map(|x| x.as_f64().unwrap()).collect();
+                [v[0] * 127.5 - v[1] * 127.5 + v[2], v[1] * 127.5 + v[0] * 127.5 + v[3]]
+            });
+            (fixtures().join(t["file"].as_str().unwrap()), centre)
+        })
+        .collect()
+}
+
+fn ok(out: &Output) -> String {
+    assert!(out.status.success(), "exit {:?}: {}", out.status.code(), String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn json_lines(s: &str) -> Vec<Value> {
+    s.lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+}
+
+fn build(dir: &Path) -> PathBuf {
     let map = dir.join("map.wlm");
-    let out = bin()
-        .args(["build"])
-        .arg(dir.join("map.png"))
+    ok(&bin()
+        .arg("build")
+        .arg(fixtures().join("map.png"))
         .arg("-o")
         .arg(&map)
         .args(["--pixel-size-um", "0.5"])
         .output()
-        .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        .unwrap());
+    map
+}
 
-    let out = bin().arg("info").arg(&map).output().unwrap();
-    let info = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success() && info.contains("1024 × 1024 px") && info.contains("format version"), "{info}");
-
-    // A batch with an unreadable eye-point in it: one line each, in order, the batch goes on.
-    let mut cmd = bin();
-    cmd.arg("locate").arg(&map);
-    for (p, _) in &eyes[..3] {
-        cmd.arg(p);
-    }
-    cmd.arg(dir.join("missing.png")).arg(&eyes[3].0).arg("--json");
-    let out = cmd.output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let lines: Vec<serde_json::Value> =
-        String::from_utf8_lossy(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
-    assert_eq!(lines.len(), 5);
-    assert_eq!(lines[3]["status"], "error");
-    assert!(lines[3]["error"].as_str().unwrap().contains("missing.png"));
-    let order = [0, 1, 2, 4];
-    for (k, &i) in [0usize, 1, 2, 3].iter().zip(&order) {
-        let l = &lines[i];
+/// Every answer line has BRIEF §4's fields, `found` agrees with `status`, and a found centre is the truth.
+fn check_answers(lines: &[Value], truth: &[Option<[f64; 2]>], offset: [f64; 2]) -> usize {
+    let mut found = 0;
+    for (l, t) in lines.iter().zip(truth) {
         for field in
             ["file", "found", "status", "transform", "center", "angle_deg", "scale", "inliers", "rms_px", "seconds"]
         {
             assert!(l.get(field).is_some(), "missing {field} in {l}");
         }
         assert_eq!(l["found"].as_bool().unwrap(), l["status"] == "found");
-        if let (Some(c), Some(t)) = (l["center"].as_array(), eyes[*k].1) {
-            let truth = [t[0] * 127.5 - t[1] * 127.5 + t[2], t[1] * 127.5 + t[0] * 127.5 + t[3]];
-            let (x, y) = (c[0].as_f64().unwrap(), c[1].as_f64().unwrap());
-            assert!((x - truth[0]).hypot(y - truth[1]) < 2.0, "{l} vs {truth:?}");
+        if let Some(c) = l["center"].as_array() {
+            let t = t.unwrap_or_else(|| panic!("found an off-map eye-point: {l}"));
+            let (x, y) = (c[0].as_f64().unwrap() - offset[0], c[1].as_f64().unwrap() - offset[1]);
+            assert!((x - t[0]).hypot(y - t[1]) < 1.0, "{l} vs {t:?}");
+            found += 1;
         }
     }
-    assert!(lines.iter().filter(|l| l["status"] == "found").count() >= 2, "{lines:?}");
+    found
+}
+
+#[test]
+fn build_info_and_locate_a_batch_in_both_formats_with_priors() {
+    let dir = scratch("locate");
+    let map = build(&dir);
+    let info = ok(&bin().arg("info").arg(&map).output().unwrap());
+    assert!(info.contains("1024 × 768 px") && info.contains("format version") && info.contains("source"), "{info}");
+
+    let eyes = eyes();
+    // A batch with an unreadable eye-point in it: one line each, in order, the batch goes on.
+    let mut cmd = bin();
+    cmd.arg("locate").arg(&map);
+    for (p, _) in &eyes[..3] {
+        cmd.arg(p);
+    }
+    cmd.arg(dir.join("missing.png"));
+    for (p, _) in &eyes[3..] {
+        cmd.arg(p);
+    }
+    let lines = json_lines(&ok(&cmd.arg("--json").output().unwrap()));
+    assert_eq!(lines.len(), eyes.len() + 1);
+    assert_eq!(lines[3]["status"], "error");
+    assert!(lines[3]["error"].as_str().unwrap().contains("missing.png"));
+    let mut answers = lines.clone();
+    answers.remove(3);
+    let truth: Vec<Option<[f64; 2]>> = eyes.iter().map(|e| e.1).collect();
+    assert!(check_answers(&answers, &truth, [0.0, 0.0]) >= 5, "{lines:?}");
+
+    // A prior that holds the truth keeps the answer; one that excludes it finds nothing.
+    let (eye, centre) = (&eyes[1].0, eyes[1].1.unwrap());
+    let answer = |args: &[String]| {
+        json_lines(&ok(&bin().arg("locate").arg(&map).arg(eye).arg("--json").args(args).output().unwrap()))[0].clone()
+    };
+    let free = answer(&[]);
+    assert_eq!(free["status"], "found");
+    let angle = free["angle_deg"].as_f64().unwrap();
+    let near = format!("{},{},{},{}", centre[0] - 50.0, centre[1] - 50.0, centre[0] + 50.0, centre[1] + 50.0);
+    let with = answer(&[
+        "--region".into(),
+        near,
+        format!("--angle-deg={}±3", angle + 1.0),
+        "--scale".into(),
+        "0.9+-0.05".into(),
+    ]);
+    assert_eq!(with["status"], "found", "{with}");
+    let wrong = answer(&[format!("--angle-deg={}±10", angle + 90.0)]);
+    assert_eq!(wrong["status"], "not_found", "{wrong}");
 
     // The readable table.
-    let out = bin().arg("locate").arg(&map).arg(&eyes[0].0).output().unwrap();
-    assert!(out.status.success() && String::from_utf8_lossy(&out.stdout).contains("status"));
+    let table = ok(&bin().arg("locate").arg(&map).arg(&eyes[0].0).arg(&eyes[1].0).output().unwrap());
+    assert!(table.lines().count() == 3 && table.contains("status") && table.contains("found"), "{table}");
+    std::fs::remove_dir_all(&dir).ok();
+}
 
-    // Bad map files: a clear message naming the file and a non-zero exit.
+#[test]
+fn tiles_build_a_registered_map_that_locates_like_the_image() {
+    let dir = scratch("tiles");
+    let map = dir.join("tiles.wlm");
+    let out = bin()
+        .arg("build")
+        .arg("--tiles")
+        .arg(fixtures().join("tiles/tiles.json"))
+        .arg("-o")
+        .arg(&map)
+        .output()
+        .unwrap();
+    ok(&out);
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(log.contains("4 tiles") && log.contains("residuals") && log.contains("cover"), "{log}");
+    let info = ok(&bin().arg("info").arg(&map).output().unwrap());
+    assert!(info.contains("4 tiles") && info.contains("0.5 µm"), "{info}");
+    // The map's frame is the stage's, corrected: off the truth by the mean stage error, which
+    // registration cannot see.
+    let manifest: Value =
+        serde_json::from_str(&std::fs::read_to_string(fixtures().join("tiles/tiles.json")).unwrap()).unwrap();
+    let truth: Value =
+        serde_json::from_str(&std::fs::read_to_string(fixtures().join("tiles/truth.json")).unwrap()).unwrap();
+    let mean = |k: &str| {
+        let (m, t) = (manifest["tiles"].as_array().unwrap(), truth["tiles"].as_array().unwrap());
+        m.iter().zip(t).map(|(a, b)| a[k].as_f64().unwrap() - b[k].as_f64().unwrap()).sum::<f64>() / m.len() as f64
+    };
+    let eyes = eyes();
+    let mut cmd = bin();
+    cmd.arg("locate").arg(&map).arg("--json");
+    for (p, _) in &eyes {
+        cmd.arg(p);
+    }
+    let lines = json_lines(&ok(&cmd.output().unwrap()));
+    let truth: Vec<Option<[f64; 2]>> = eyes.iter().map(|e| e.1).collect();
+    assert!(check_answers(&lines, &truth, [mean("x"), mean("y")]) >= 5, "{lines:?}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn overlays_are_written_for_every_answer() {
+    let dir = scratch("overlay");
+    let map = build(&dir);
+    let pictures = dir.join("pictures");
+    let eyes = eyes();
+    let mut cmd = bin();
+    cmd.arg("locate").arg(&map).arg("--json").arg("--overlay").arg(&pictures);
+    for (p, _) in &eyes {
+        cmd.arg(p);
+    }
+    let lines = json_lines(&ok(&cmd.output().unwrap()));
+    for l in &lines {
+        let p = PathBuf::from(l["overlay"].as_str().unwrap_or_else(|| panic!("no overlay in {l}")));
+        let img = image::open(&p).unwrap();
+        assert!(img.width() > 900 && img.height() > 400, "{}", p.display());
+    }
+    // A map file whose source image is gone: a clear error before the batch, unless --map-image.
+    let moved = dir.join("moved.png");
+    std::fs::copy(fixtures().join("map.png"), &moved).unwrap();
+    let map2 = dir.join("map2.wlm");
+    ok(&bin().arg("build").arg(&moved).arg("-o").arg(&map2).output().unwrap());
+    std::fs::remove_file(&moved).unwrap();
+    let out = bin().arg("locate").arg(&map2).arg(&eyes[0].0).arg("--overlay").arg(&pictures).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--map-image"));
+    let out = bin()
+        .arg("locate")
+        .arg(&map2)
+        .arg(&eyes[1].0)
+        .arg("--overlay")
+        .arg(&pictures)
+        .arg("--map-image")
+        .arg(fixtures().join("map.png"))
+        .arg("--json")
+        .output()
+        .unwrap();
+    assert!(json_lines(&ok(&out))[0]["overlay"].is_string());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn serve_answers_each_request_line_and_survives_bad_ones() {
+    let dir = scratch("serve");
+    let map = build(&dir);
+    let eyes = eyes();
+    let mut child = bin().arg("serve").arg(&map).stdin(Stdio::piped()).stdout(Stdio::piped()).spawn().unwrap();
+    {
+        let stdin = child.stdin.as_mut().unwrap();
+        let e = |i: usize| eyes[i].0.display().to_string();
+        writeln!(stdin, "{}", serde_json::json!({"eye": e(1), "id": 1})).unwrap();
+        writeln!(stdin, "not json").unwrap();
+        writeln!(stdin).unwrap();
+        writeln!(
+            stdin,
+            "{}",
+            serde_json::json!({"eye": e(2), "id": "two", "angle_deg": [0.0, 360.0], "scale": "1.1±0.2"})
+        )
+        .unwrap();
+        writeln!(stdin, "{}", serde_json::json!({"eye": "nowhere.png", "id": 3})).unwrap();
+        writeln!(stdin, "{}", serde_json::json!({"eye": e(1), "id": 4, "region": [0.0, 0.0, 10.0, 10.0]})).unwrap();
+        writeln!(stdin, "{}", serde_json::json!({"eye": e(1), "id": 5, "scale": "1±-1"})).unwrap();
+    }
+    let out = child.wait_with_output().unwrap();
+    let lines = json_lines(&ok(&out));
+    assert_eq!(lines.len(), 6, "{lines:?}");
+    assert_eq!((lines[0]["id"].as_i64(), lines[0]["status"].as_str()), (Some(1), Some("found")));
+    assert_eq!(lines[1]["status"], "error");
+    assert_eq!(lines[2]["id"], "two");
+    assert_eq!(lines[3]["status"], "error");
+    assert!(lines[3]["error"].as_str().unwrap().contains("nowhere.png"));
+    assert_eq!(lines[4]["status"], "not_found", "a region that excludes the truth: {}", lines[4]);
+    assert_eq!(lines[5]["status"], "error");
+    let truth: Vec<Option<[f64; 2]>> = vec![eyes[1].1, eyes[2].1];
+    check_answers(&[lines[0].clone(), lines[2].clone()], &truth, [0.0, 0.0]);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn bad_inputs_exit_2_with_a_message_naming_the_problem() {
+    let dir = scratch("bad");
+    let map = build(&dir);
+    let eye = eyes()[0].0.clone();
     let bytes = std::fs::read(&map).unwrap();
-    let cases: Vec<(&str, Vec<u8>, &str)> = vec![
-        ("png.wlm", std::fs::read(dir.join("map.png")).unwrap(), "not a waferloc map file"),
+    let with = |f: &dyn Fn(&mut Vec<u8>)| {
+        let mut b = bytes.clone();
+        f(&mut b);
+        b
+    };
+    let map_cases: Vec<(&str, Vec<u8>, &str)> = vec![
+        ("png.wlm", std::fs::read(fixtures().join("map.png")).unwrap(), "not a waferloc map file"),
+        ("empty.wlm", Vec::new(), "not a waferloc map file"),
         ("trunc.wlm", bytes[..bytes.len() / 3].to_vec(), "truncated"),
         (
             "flip.wlm",
-            {
-                let mut b = bytes.clone();
+            with(&|b| {
                 let n = b.len() - 10;
                 b[n] ^= 1;
-                b
-            },
+            }),
             "corrupt",
         ),
+        ("version.wlm", with(&|b| b[8] = 99), "version 99"),
+        ("hostile.wlm", with(&|b| b[12..20].copy_from_slice(&u64::MAX.to_le_bytes())), "truncated"),
     ];
-    for (name, data, want) in cases {
+    for (name, data, want) in map_cases {
         let p = dir.join(name);
         std::fs::write(&p, data).unwrap();
-        let out = bin().arg("locate").arg(&p).arg(&eyes[0].0).output().unwrap();
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert!(!out.status.success() && err.contains(want) && err.contains(name), "{name}: {err}");
+        for sub in ["locate", "info", "serve"] {
+            let mut cmd = bin();
+            cmd.arg(sub).arg(&p);
+            if sub == "locate" {
+                cmd.arg(&eye);
+            }
+            let out = cmd.stdin(Stdio::null()).output().unwrap();
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert!(out.status.code() == Some(2) && err.contains(want) && err.contains(name), "{sub} {name}: {err}");
+        }
     }
-    let out = bin().arg("locate").arg(&map).arg(&eyes[0].0).args(["--region", "1,2,nan,4"]).output().unwrap();
-    assert!(!out.status.success());
-    let out = bin().arg("build").arg(dir.join("nothing.png")).arg("-o").arg(dir.join("x.wlm")).output().unwrap();
-    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("nothing.png"));
+    let manifest = dir.join("tiles.json");
+    std::fs::write(&manifest, r#"{"pixel_size_um": 0.5, "tiles": [{"file": "gone.png", "x": 0, "y": 0}]}"#).unwrap();
+    let bad_manifest = dir.join("bad.json");
+    std::fs::write(&bad_manifest, "{\"tiles\": 3}").unwrap();
+    let arg_cases: Vec<(Vec<String>, &str)> = vec![
+        (
+            vec![
+                "locate".into(),
+                map.display().to_string(),
+                eye.display().to_string(),
+                "--region".into(),
+                "1,2,nan,4".into(),
+            ],
+            "region",
+        ),
+        (
+            vec![
+                "locate".into(),
+                map.display().to_string(),
+                eye.display().to_string(),
+                "--region".into(),
+                "9,9,1,1".into(),
+            ],
+            "X0 ≤ X1",
+        ),
+        (
+            vec![
+                "locate".into(),
+                map.display().to_string(),
+                eye.display().to_string(),
+                "--angle-deg".into(),
+                "5±x".into(),
+            ],
+            "angle-deg",
+        ),
+        (
+            vec!["locate".into(), map.display().to_string(), eye.display().to_string(), "--bases".into(), "0".into()],
+            "bases",
+        ),
+        (
+            vec![
+                "build".into(),
+                dir.join("nothing.png").display().to_string(),
+                "-o".into(),
+                dir.join("x.wlm").display().to_string(),
+            ],
+            "nothing.png",
+        ),
+        (
+            vec![
+                "build".into(),
+                fixtures().join("map.png").display().to_string(),
+                "-o".into(),
+                dir.join("x.wlm").display().to_string(),
+                "--pixel-size-um".into(),
+                "-1".into(),
+            ],
+            "pixel-size-um",
+        ),
+        (
+            vec![
+                "build".into(),
+                "--tiles".into(),
+                manifest.display().to_string(),
+                "-o".into(),
+                dir.join("x.wlm").display().to_string(),
+            ],
+            "gone.png",
+        ),
+        (
+            vec![
+                "build".into(),
+                "--tiles".into(),
+                bad_manifest.display().to_string(),
+                "-o".into(),
+                dir.join("x.wlm").display().to_string(),
+            ],
+            "manifest",
+        ),
+        (vec!["build".into(), "-o".into(), dir.join("x.wlm").display().to_string()], "required"),
+    ];
+    for (args, want) in arg_cases {
+        let out = bin().args(&args).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.code() == Some(2) && err.contains(want), "{args:?}: {err}");
+    }
     std::fs::remove_dir_all(&dir).ok();
 }

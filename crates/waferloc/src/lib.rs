@@ -24,13 +24,17 @@
 //! assert_eq!(localizer.localize(&eye).unwrap().status(), "not_found");
 //! ```
 
+mod image_io;
 mod localize;
 mod map;
 mod mapfile;
+mod tiles;
 
-pub use localize::{Found, Localization, Localizer, LocalizerConfig, NotFoundReason, Trace};
+pub use image_io::{decode_image, read_image, read_image_limited, ImageError, DEFAULT_MAX_DECODE_BYTES};
+pub use localize::{Found, Localization, Localizer, LocalizerConfig, NotFoundReason, Prior, Trace, Window};
 pub use map::{MapConfig, WaferMap};
 pub use mapfile::{MapFileError, FORMAT_VERSION, MAGIC};
+pub use tiles::{MapPixels, MapSource, PlacedTile, TileConfig, TileEntry, TileError, TileManifest, TileReport};
 pub use waferloc_features::{detect_corners, Corner, DetectorConfig, GrayImage};
 pub use waferloc_hash::{Binning, IndexConfig, MemoryAccount, VoteConfig, VoteStats};
 pub use waferloc_quadtree::Region;
@@ -62,6 +66,12 @@ pub enum Error {
     /// A map file could not be read or written.
     #[error(transparent)]
     MapFile(#[from] MapFileError),
+    /// An image could not be read.
+    #[error(transparent)]
+    Image(#[from] ImageError),
+    /// A tile manifest or one of its tiles is unusable.
+    #[error(transparent)]
+    Tiles(#[from] TileError),
     /// The region has a NaN or infinite bound.
     #[error("the expected region has a NaN or infinite bound")]
     InvalidRegion,

@@ -143,6 +143,10 @@ pub enum NotFoundReason {
         best_inliers: usize,
         /// Its log10 expected false alarms.
         best_false_alarm_log10: f64,
+        /// Its pose, eye px → map px, when a candidate was verified at all (for pictures: never
+        /// an answer).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        best_transform: Option<[f64; 4]>,
     },
 }
 
@@ -194,6 +198,88 @@ pub struct Trace {
     pub verifications: usize,
 }
 
+/// A window `center ± tolerance` on a quantity a tool knows roughly (degrees for angles).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Window {
+    /// The expected value.
+    pub center: f64,
+    /// How far the truth may lie from it (≥ 0).
+    pub tolerance: f64,
+}
+
+impl Window {
+    /// `center ± tolerance`.
+    pub fn new(center: f64, tolerance: f64) -> Self {
+        Self { center, tolerance }
+    }
+
+    fn is_valid(&self) -> bool {
+        self.center.is_finite() && self.tolerance.is_finite() && self.tolerance >= 0.0
+    }
+
+    /// True when `x` lies in the window widened by `slack`.
+    fn holds(&self, x: f64, slack: f64) -> bool {
+        (x - self.center).abs() <= self.tolerance + slack
+    }
+
+    /// True when the angle `deg` lies in the window widened by `slack`, modulo 360°.
+    fn holds_angle(&self, deg: f64, slack: f64) -> bool {
+        let d = (deg - self.center).rem_euclid(360.0);
+        d.min(360.0 - d) <= self.tolerance + slack
+    }
+}
+
+/// What the tool already knows about an eye-point, to restrict (and speed up) the search.
+/// `Prior::default()` knows nothing: absolute localization.
+///
+/// ```
+/// use waferloc::{Prior, Region, Window};
+/// let prior = Prior {
+///     region: Some(Region::new(1000.0, 1000.0, 1500.0, 1500.0)),
+///     angle_deg: Some(Window::new(0.0, 5.0)),
+///     scale: Some(Window::new(1.0, 0.05)),
+/// };
+/// assert!(prior.validate().is_ok());
+/// ```
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Prior {
+    /// The box, map px, that holds the eye-point's centre.
+    pub region: Option<Region>,
+    /// The eye-point's rotation on the map, degrees.
+    pub angle_deg: Option<Window>,
+    /// Its scale, map px per eye px.
+    pub scale: Option<Window>,
+}
+
+impl Prior {
+    /// Checks that every bound is finite and every tolerance non-negative.
+    pub fn validate(&self) -> Result<(), Error> {
+        if self.region.is_some_and(|r| !r.is_finite()) {
+            return Err(Error::InvalidRegion);
+        }
+        for (field, w) in [("prior.angle_deg", self.angle_deg), ("prior.scale", self.scale)] {
+            if let Some(w) = w {
+                if !w.is_valid() {
+                    return Err(Error::InvalidConfig {
+                        field,
+                        value: if w.center.is_finite() { w.tolerance } else { w.center },
+                    });
+                }
+            }
+        }
+        if self.scale.is_some_and(|w| w.center <= 0.0) {
+            return Err(Error::InvalidConfig { field: "prior.scale", value: self.scale.map_or(0.0, |w| w.center) });
+        }
+        Ok(())
+    }
+
+    /// True when a pose with this angle and scale agrees with the prior, each widened by its slack.
+    fn admits(&self, t: &Similarity, angle_slack_deg: f64, scale_slack: f64) -> bool {
+        self.angle_deg.is_none_or(|w| w.holds_angle(t.angle_deg(), angle_slack_deg))
+            && self.scale.is_none_or(|w| w.holds(t.scale(), scale_slack * w.center))
+    }
+}
+
 /// Localizes eye-points on one map. `Send + Sync`: share one across threads.
 pub struct Localizer<'m> {
     map: &'m WaferMap,
@@ -218,6 +304,11 @@ impl<'m> Localizer<'m> {
         Ok(Self { map, config })
     }
 
+    /// The map.
+    pub fn map(&self) -> &'m WaferMap {
+        self.map
+    }
+
     /// The configuration.
     pub fn config(&self) -> &LocalizerConfig {
         &self.config
@@ -225,20 +316,26 @@ impl<'m> Localizer<'m> {
 
     /// Absolute localization: anywhere on the map.
     pub fn localize(&self, eye: &GrayImage) -> Result<Localization, Error> {
-        Ok(self.trace(eye, None)?.answers.pop().unwrap_or(Localization::NotFound(NotFoundReason::NoBasis)))
+        self.localize_with(eye, &Prior::default())
     }
 
     /// Incremental localization: the eye-point's centre is known to lie in `region` (map px);
     /// only index entries that an eye-point centred there could touch are visited.
     pub fn localize_in(&self, eye: &GrayImage, region: Region) -> Result<Localization, Error> {
-        Ok(self.trace(eye, Some(region))?.answers.pop().unwrap_or(Localization::NotFound(NotFoundReason::NoBasis)))
+        self.localize_with(eye, &Prior { region: Some(region), ..Prior::default() })
+    }
+
+    /// Localization under what the tool knows: a region (as [`Localizer::localize_in`]), and
+    /// windows on angle and scale. Candidates outside the windows are dropped before they are
+    /// verified, so a tight prior is also a faster search; a pose outside them is never answered.
+    pub fn localize_with(&self, eye: &GrayImage, prior: &Prior) -> Result<Localization, Error> {
+        Ok(self.trace(eye, prior)?.answers.pop().unwrap_or(Localization::NotFound(NotFoundReason::NoBasis)))
     }
 
     /// The answer after each basis, with the work done.
-    pub fn trace(&self, eye: &GrayImage, region: Option<Region>) -> Result<Trace, Error> {
-        if region.is_some_and(|r| !r.is_finite()) {
-            return Err(Error::InvalidRegion);
-        }
+    pub fn trace(&self, eye: &GrayImage, prior: &Prior) -> Result<Trace, Error> {
+        prior.validate()?;
+        let region = prior.region;
         let cfg = &self.config;
         let k_max = cfg.max_bases;
         let field = (eye.width(), eye.height());
@@ -297,6 +394,10 @@ impl<'m> Localizer<'m> {
                     if s0 < s_lo * 0.97 || s0 > s_hi * 1.03 {
                         continue;
                     }
+                    // Nor is one the tool rules out; a basis's pose is good to a few degrees and per cent.
+                    if !prior.admits(&initial, PRIOR_SLACK_DEG, PRIOR_SLACK_SCALE) {
+                        continue;
+                    }
                     let center = initial.apply(eye_center(field));
                     // A basis's pose is only as good as its two points: a few px at the centre.
                     if scored.iter().any(|s| dist(s.center, center) <= SAME_POSE_PX) {
@@ -314,6 +415,9 @@ impl<'m> Localizer<'m> {
                             continue;
                         }
                         if region.is_some_and(|r| !r.grown(cfg.distinct_px).contains(center)) {
+                            continue;
+                        }
+                        if !prior.admits(&h.transform, 0.0, 0.0) {
                             continue;
                         }
                         if scored.iter().any(|s| dist(s.center, center) <= cfg.distinct_px) {
@@ -430,7 +534,7 @@ impl<'m> Localizer<'m> {
         let cfg = &self.config;
         if scored.is_empty() {
             return Localization::NotFound(if any_candidate {
-                NotFoundReason::NotVerified { best_inliers: 0, best_false_alarm_log10: 0.0 }
+                NotFoundReason::NotVerified { best_inliers: 0, best_false_alarm_log10: 0.0, best_transform: None }
             } else {
                 NotFoundReason::NoCandidate
             });
@@ -452,6 +556,7 @@ impl<'m> Localizer<'m> {
             return Localization::NotFound(NotFoundReason::NotVerified {
                 best_inliers: best.hypothesis.inliers.len(),
                 best_false_alarm_log10: best_nfa,
+                best_transform: Some(best.hypothesis.transform.to_array()),
             });
         }
         let rivals: Vec<[f64; 4]> = scored[1..]
@@ -489,6 +594,11 @@ impl<'m> Localizer<'m> {
         })
     }
 }
+
+/// How far a basis's two-point pose may stray from the final one in angle (degrees) and in
+/// relative scale: candidates are held to a prior only this loosely before verification.
+const PRIOR_SLACK_DEG: f64 = 3.0;
+const PRIOR_SLACK_SCALE: f64 = 0.04;
 
 /// Poses whose centres lie this close are taken as the same when a basis points at them, px.
 const SAME_POSE_PX: f64 = 8.0;

@@ -6,6 +6,7 @@ use waferloc_hash::{HashIndex, IndexConfig};
 use waferloc_quadtree::{LinearQuadtree, Region, ZGrid};
 use waferloc_verify::Similarity;
 
+use crate::tiles::MapSource;
 use crate::Error;
 
 /// How a map is built.
@@ -37,6 +38,9 @@ pub struct WaferMap {
     features: Vec<Corner>,
     index: HashIndex,
     tree: LinearQuadtree<u32>,
+    /// Where the map's pixels can be read again (for pictures); `None` when built from a source
+    /// the map cannot name.
+    source: Option<MapSource>,
 }
 
 impl WaferMap {
@@ -49,8 +53,23 @@ impl WaferMap {
     /// assert_eq!(map.features().len(), 0); // a blank map has nothing to find
     /// ```
     pub fn from_image(image: &GrayImage, pixel_size_um: f64, config: &MapConfig) -> Result<Self, Error> {
+        Self::from_image_with_progress(image, pixel_size_um, config, &mut |_, _| {})
+    }
+
+    /// As [`WaferMap::from_image`], calling `progress(pieces detected, pieces)` as detection goes.
+    pub fn from_image_with_progress(
+        image: &GrayImage,
+        pixel_size_um: f64,
+        config: &MapConfig,
+        progress: &mut dyn FnMut(usize, usize),
+    ) -> Result<Self, Error> {
         let (w, h) = (image.width(), image.height());
+        let piece = config.tile_px.max(64);
+        let pieces = w.div_ceil(piece) as usize * h.div_ceil(piece) as usize;
+        let mut done = 0;
         Self::from_source(w, h, pixel_size_um, config, |x0, y0, tw, th| {
+            done += 1;
+            progress(done, pieces);
             let mut px = Vec::with_capacity(tw as usize * th as usize);
             for y in y0..y0 + th {
                 let row = &image.pixels()[(y * w + x0) as usize..(y * w + x0 + tw) as usize];
@@ -96,7 +115,7 @@ impl WaferMap {
             grid,
             features.iter().enumerate().map(|(i, c)| ([c.x as f64, c.y as f64], i as u32)).collect(),
         );
-        Ok(Self { width, height, pixel_size_um, config: config.clone(), features, index, tree })
+        Ok(Self { width, height, pixel_size_um, config: config.clone(), features, index, tree, source: None })
     }
 
     /// Checks the invariants localization relies on (for a map read from a file).
@@ -116,6 +135,16 @@ impl WaferMap {
             return Err("the quadtree names a feature that does not exist".into());
         }
         Ok(())
+    }
+
+    /// The map, remembering where its pixels can be read again.
+    pub fn with_source(self, source: MapSource) -> Self {
+        Self { source: Some(source), ..self }
+    }
+
+    /// Where the map's pixels can be read again, if known.
+    pub fn source(&self) -> Option<&MapSource> {
+        self.source.as_ref()
     }
 
     /// Width, px.

@@ -1,7 +1,7 @@
 //! End-to-end behaviour of the facade on a small synthetic wafer.
 
 use rayon::prelude::*;
-use waferloc::{GrayImage, Localization, Localizer, LocalizerConfig, MapConfig, Region, WaferMap};
+use waferloc::{GrayImage, Localization, Localizer, LocalizerConfig, MapConfig, Prior, Region, WaferMap, Window};
 use waferloc_synth::{SynthConfig, VariationConfig, VariationKind, Wafer};
 
 fn wafer(variation: VariationConfig) -> Wafer {
@@ -120,4 +120,42 @@ fn degenerate_eye_points_are_not_found_and_bad_settings_are_errors() {
     assert!(Localizer::new(&map, bad).is_err());
     let img = eye(&w, 0).0;
     assert!(loc.localize_in(&img, Region::new(f64::NAN, 0.0, 1.0, 1.0)).is_err());
+}
+
+#[test]
+fn angle_and_scale_priors_keep_the_truth_and_rule_out_the_rest() {
+    let v = VariationConfig { enabled: vec![VariationKind::Rotation, VariationKind::Scale], ..VariationConfig::full() };
+    let w = wafer(v);
+    let map = map_of(&w);
+    let loc = Localizer::new(&map, LocalizerConfig::default()).unwrap();
+    let mut found_with_prior = 0;
+    for i in 0..16 {
+        let (img, truth) = eye(&w, i);
+        let Some(t) = truth.transform.filter(|_| truth.locatable()) else { continue };
+        let (angle, scale) = (t[1].atan2(t[0]).to_degrees(), t[0].hypot(t[1]));
+        let right = Prior {
+            angle_deg: Some(Window::new(angle + 2.0, 5.0)),
+            scale: Some(Window::new(scale, 0.05)),
+            ..Prior::default()
+        };
+        let a = loc.localize_with(&img, &right).unwrap();
+        if a.found().is_some() {
+            assert!(is_hit(&a, t), "eye-point {i}: {a:?}");
+            found_with_prior += 1;
+        }
+        // A window that excludes the true angle (or scale) never answers.
+        let wrong_angle = Prior { angle_deg: Some(Window::new(angle + 90.0, 10.0)), ..Prior::default() };
+        assert!(loc.localize_with(&img, &wrong_angle).unwrap().found().is_none(), "eye-point {i}");
+        let wrong_scale = Prior { scale: Some(Window::new(scale * 1.3, 0.05)), ..Prior::default() };
+        assert!(loc.localize_with(&img, &wrong_scale).unwrap().found().is_none(), "eye-point {i}");
+    }
+    assert!(found_with_prior >= 4, "only {found_with_prior} found with the right prior");
+    let img = eye(&w, 0).0;
+    for bad in [
+        Prior { angle_deg: Some(Window::new(f64::NAN, 1.0)), ..Prior::default() },
+        Prior { scale: Some(Window::new(1.0, -0.1)), ..Prior::default() },
+        Prior { scale: Some(Window::new(0.0, 0.1)), ..Prior::default() },
+    ] {
+        assert!(loc.localize_with(&img, &bad).is_err(), "{bad:?}");
+    }
 }
