@@ -72,8 +72,11 @@ impl Default for DetectorConfig {
     }
 }
 
+/// The largest radius, cell or border the detector accepts, px.
+const MAX_RADIUS_PX: u32 = 4096;
+
 impl DetectorConfig {
-    /// Checks that every value is finite and in range.
+    /// Checks that every value is finite and in range (lengths at most 4096 px).
     pub fn validate(&self) -> Result<(), FeatureError> {
         let positive = |name: &'static str, v: f32| {
             if v.is_finite() && v > 0.0 {
@@ -93,6 +96,17 @@ impl DetectorConfig {
         }
         if self.cell_px == 0 {
             return Err(FeatureError::InvalidConfig { field: "cell_px", value: 0.0 });
+        }
+        for (field, v) in [
+            ("normalization_radius_px", self.normalization_radius_px),
+            ("nms_radius_px", self.nms_radius_px),
+            ("cell_px", self.cell_px),
+            ("border_px", self.border_px),
+            ("orientation_radius_px", self.orientation_radius_px),
+        ] {
+            if v > MAX_RADIUS_PX {
+                return Err(FeatureError::InvalidConfig { field, value: v as f64 });
+            }
         }
         if self.derivative_sigma_px > 20.0 || self.integration_sigma_px > 20.0 {
             return Err(FeatureError::InvalidConfig { field: "sigma", value: self.integration_sigma_px as f64 });

@@ -186,58 +186,59 @@ impl Default for VoteConfig {
     }
 }
 
-/// Spatial buckets over points for neighbour searches while building and selecting.
+/// Spatial buckets over points for neighbour searches while building and selecting. Only
+/// occupied cells are stored (sorted by cell key), so memory is O(points) however far apart the
+/// points lie — a sparse scan of a large wafer costs no more than a dense one.
 pub(crate) struct Buckets {
     cell: f64,
-    nx: usize,
-    ny: usize,
+    /// Occupied cells' keys, ascending.
+    keys: Vec<u64>,
+    /// `items[start[k]..start[k + 1]]` lie in cell `keys[k]`.
     start: Vec<u32>,
     items: Vec<u32>,
 }
 
 impl Buckets {
+    /// The key of cell `(i, j)`: row major over 2³² columns, so any finite map fits.
+    fn key(i: u64, j: u64) -> u64 {
+        j << 32 | i
+    }
+
+    fn cell_of(&self, v: f64) -> u64 {
+        ((v.max(0.0) / self.cell) as u64).min(u32::MAX as u64)
+    }
+
     pub(crate) fn new(points: &[[f32; 2]], cell: f64) -> Self {
-        let (mut mx, mut my) = (1.0f64, 1.0f64);
-        for p in points {
-            mx = mx.max(p[0] as f64);
-            my = my.max(p[1] as f64);
+        let mut me = Self { cell, keys: Vec::new(), start: Vec::new(), items: Vec::new() };
+        let mut keyed: Vec<(u64, u32)> = points
+            .iter()
+            .enumerate()
+            .map(|(n, p)| (Self::key(me.cell_of(p[0] as f64), me.cell_of(p[1] as f64)), n as u32))
+            .collect();
+        keyed.sort_unstable();
+        for (k, (key, n)) in keyed.into_iter().enumerate() {
+            if me.keys.last() != Some(&key) {
+                me.keys.push(key);
+                me.start.push(k as u32);
+            }
+            me.items.push(n);
         }
-        let nx = (mx / cell).floor() as usize + 1;
-        let ny = (my / cell).floor() as usize + 1;
-        let idx = |p: &[f32; 2]| {
-            let i = ((p[0].max(0.0) as f64 / cell) as usize).min(nx - 1);
-            let j = ((p[1].max(0.0) as f64 / cell) as usize).min(ny - 1);
-            j * nx + i
-        };
-        let mut start = vec![0u32; nx * ny + 1];
-        for p in points {
-            start[idx(p) + 1] += 1;
-        }
-        for k in 0..nx * ny {
-            start[k + 1] += start[k];
-        }
-        let mut fill = start.clone();
-        let mut items = vec![0u32; points.len()];
-        for (n, p) in points.iter().enumerate() {
-            let k = idx(p);
-            items[fill[k] as usize] = n as u32;
-            fill[k] += 1;
-        }
-        Self { cell, nx, ny, start, items }
+        me.start.push(me.items.len() as u32);
+        me
     }
 
     /// Calls `f` with every point index whose bucket meets the disc of radius `r` about `c`.
     pub(crate) fn near(&self, c: [f64; 2], r: f64, mut f: impl FnMut(u32)) {
-        let i0 = ((c[0] - r) / self.cell).floor().max(0.0) as usize;
-        let j0 = ((c[1] - r) / self.cell).floor().max(0.0) as usize;
-        let i1 = (((c[0] + r) / self.cell).floor().max(0.0) as usize).min(self.nx - 1);
-        let j1 = (((c[1] + r) / self.cell).floor().max(0.0) as usize).min(self.ny - 1);
+        let (i0, i1) = (self.cell_of(c[0] - r), self.cell_of(c[0] + r));
+        let (j0, j1) = (self.cell_of(c[1] - r), self.cell_of(c[1] + r));
         for j in j0..=j1 {
-            for i in i0..=i1 {
-                let k = j * self.nx + i;
+            // The row's occupied cells from i0 on, by one binary search.
+            let mut k = self.keys.partition_point(|&key| key < Self::key(i0, j));
+            while k < self.keys.len() && self.keys[k] <= Self::key(i1, j) {
                 for &n in &self.items[self.start[k] as usize..self.start[k + 1] as usize] {
                     f(n);
                 }
+                k += 1;
             }
         }
     }
@@ -539,5 +540,36 @@ impl MemoryAccount {
     /// The total.
     pub fn total(&self) -> usize {
         self.entries + self.bases + self.points + self.bins
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn buckets_find_every_point_near_a_centre_however_sparse_the_points() {
+        // Dense clusters far apart: a dense grid over their extent would hold 10¹⁰ cells.
+        let mut pts: Vec<[f32; 2]> = Vec::new();
+        for (cx, cy) in [(10.0f32, 10.0f32), (4.0e6, 3.0e6), (9.9e6, 20.0)] {
+            for k in 0..50 {
+                pts.push([cx + (k % 7) as f32 * 13.0, cy + (k / 7) as f32 * 11.0]);
+            }
+        }
+        let b = Buckets::new(&pts, 40.0);
+        for c in [[30.0, 40.0], [4.0e6 + 40.0, 3.0e6 + 30.0], [9.9e6, 0.0], [-100.0, -100.0]] {
+            let mut got = Vec::new();
+            b.near(c, 50.0, |n| got.push(n));
+            got.sort_unstable();
+            // Every point within r is visited (more may be: buckets are squares).
+            for (n, p) in pts.iter().enumerate() {
+                if (p[0] as f64 - c[0]).hypot(p[1] as f64 - c[1]) <= 50.0 {
+                    assert!(got.binary_search(&(n as u32)).is_ok(), "point {n} at {p:?} missed from {c:?}");
+                }
+            }
+            // And no point far away (negative coordinates clamp to the first row and column).
+            let c0 = [c[0].max(0.0), c[1].max(0.0)];
+            assert!(got.iter().all(|&n| (pts[n as usize][0] as f64 - c0[0]).abs() <= 50.0 + 80.0));
+        }
     }
 }

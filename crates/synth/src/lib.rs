@@ -226,6 +226,37 @@ impl Wafer {
     }
 }
 
+impl Wafer {
+    /// A clean view of the map (no process or image variation) through the eye-point camera at
+    /// `pose` (eye px → map px), with its truth: for property tests of localization at any pose.
+    pub fn view_at(&self, pose: &Pose) -> EyePoint {
+        let cfg = &self.config;
+        let (w, h) = cfg.eye_size;
+        let rects = self.layout.rects_in(&pose.footprint(w, h).grown(8.0));
+        let mut img = render::render(&rects, pose, (w, h), &cfg.optics, &GeometryChange::default(), self.layout.seed());
+        let mut variation = AppliedVariation {
+            angle_deg: pose.b.atan2(pose.a).to_degrees(),
+            scale: pose.scale(),
+            gamma: 1.0,
+            ..Default::default()
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(sub_seed(cfg.seed, &[102]));
+        let clean = VariationConfig::clean();
+        let pixels = variation::apply_image_variation(&clean, &mut variation, &mut img, (w, h), &mut rng);
+        let (class, unlocatable_fraction) = classify(&self.layout, pose, (w, h));
+        let truth = EyeTruth {
+            id: "view".into(),
+            file: String::new(),
+            present: true,
+            transform: Some(pose.to_array()),
+            class,
+            unlocatable_fraction,
+            variation,
+        };
+        EyePoint { width: w, height: h, pixels, truth }
+    }
+}
+
 /// The class an eye-point mostly sees, from a 16 × 16 grid of samples over its field: blank when
 /// ≥ 90 % of it is blank or scribe lane, array when ≥ 90 % is array or blank (purely periodic),
 /// otherwise the most frequent locatable class.

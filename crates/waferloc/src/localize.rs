@@ -433,7 +433,13 @@ impl<'m> Localizer<'m> {
                 }
             }
             let answer = self.decide(&mut scored, trace.verifications, any_candidate, &eye_features);
-            let stop = k + 1 >= 2 && answer.found().is_some_and(|f| f.false_alarm_log10 <= cfg.early_stop_log10);
+            // Stop early only on a pose that explains most of the eye-point: a shifted copy of
+            // repeated structure can pass the chance test while explaining only part of it, and
+            // the next bases may find the pose that explains it all.
+            let stop = k + 1 >= 2
+                && answer.found().is_some_and(|f| {
+                    f.false_alarm_log10 <= cfg.early_stop_log10 && 2 * f.inliers >= eye_features.points().len()
+                });
             trace.answers.push(answer);
             if stop {
                 break;

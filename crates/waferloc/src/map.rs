@@ -28,6 +28,17 @@ impl Default for MapConfig {
     }
 }
 
+impl MapConfig {
+    /// Checks ranges; errors name the field.
+    pub fn validate(&self) -> Result<(), Error> {
+        self.detector.validate()?;
+        if self.tile_px > 1 << 16 {
+            return Err(Error::InvalidConfig { field: "tile_px", value: self.tile_px as f64 });
+        }
+        Ok(())
+    }
+}
+
 /// A wafer map ready for localization.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct WaferMap {
@@ -91,6 +102,7 @@ impl WaferMap {
     where
         F: FnMut(u32, u32, u32, u32) -> Result<GrayImage, FeatureError>,
     {
+        config.validate()?;
         let features = detect_corners_tiled(width, height, config.tile_px.max(64), &config.detector, tile)?;
         Self::from_features(width, height, pixel_size_um, config, features)
     }

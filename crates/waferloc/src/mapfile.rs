@@ -77,17 +77,24 @@ fn config() -> bincode::config::Configuration {
     bincode::config::standard()
 }
 
+/// A map-file payload behind a valid header (magic, this format version, length, CRC-32): what
+/// [`WaferMap::to_bytes`] writes around the encoded map. Public for tools and fuzzing, which
+/// need inputs that get past the checksum to the decoder.
+pub fn frame_payload(payload: &[u8]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(HEADER + payload.len());
+    out.extend_from_slice(&MAGIC);
+    out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+    out.extend_from_slice(&(payload.len() as u64).to_le_bytes());
+    out.extend_from_slice(&crc32fast::hash(payload).to_le_bytes());
+    out.extend_from_slice(payload);
+    out
+}
+
 impl WaferMap {
     /// The map as map-file bytes (header and payload).
     pub fn to_bytes(&self) -> Result<Vec<u8>, MapFileError> {
         let payload = bincode::serde::encode_to_vec(self, config()).map_err(|e| MapFileError::Encode(e.to_string()))?;
-        let mut out = Vec::with_capacity(HEADER + payload.len());
-        out.extend_from_slice(&MAGIC);
-        out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
-        out.extend_from_slice(&(payload.len() as u64).to_le_bytes());
-        out.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
-        out.extend_from_slice(&payload);
-        Ok(out)
+        Ok(frame_payload(&payload))
     }
 
     /// A map from map-file bytes; `path` only names the source in errors.

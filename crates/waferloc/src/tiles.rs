@@ -179,6 +179,7 @@ impl Default for TileConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PlacedTile {
     /// The image (as the manifest names it, joined to the manifest's folder).
+    #[serde(with = "path_bytes")]
     pub file: PathBuf,
     /// Registered map x of the top-left pixel centre, px.
     pub x: f64,
@@ -197,6 +198,7 @@ pub enum MapSource {
     /// One stitched image.
     Image {
         /// The image file.
+        #[serde(with = "path_bytes")]
         path: PathBuf,
     },
     /// Tiles at their registered positions.
@@ -314,6 +316,33 @@ impl TileReport {
     }
 }
 
+/// Paths as strings in human-readable formats (JSON), and as a sequence of bytes in binary ones
+/// (the map file): bincode allocates a string's whole claimed length before reading it, so a
+/// hostile length in a map file would be a giant allocation; a sequence grows only as its
+/// elements decode.
+mod path_bytes {
+    use std::path::{Path, PathBuf};
+
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(path: &Path, s: S) -> Result<S::Ok, S::Error> {
+        if s.is_human_readable() {
+            s.serialize_str(&path.to_string_lossy())
+        } else {
+            s.collect_seq(path.to_string_lossy().as_bytes())
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<PathBuf, D::Error> {
+        if d.is_human_readable() {
+            Ok(PathBuf::from(String::deserialize(d)?))
+        } else {
+            let bytes = Vec::<u8>::deserialize(d)?;
+            String::from_utf8(bytes).map(PathBuf::from).map_err(serde::de::Error::custom)
+        }
+    }
+}
+
 /// One overlap measurement: tile b's correction minus tile a's, px.
 struct PairShift {
     a: usize,
@@ -357,6 +386,7 @@ impl WaferMap {
         progress: &mut dyn FnMut(usize, usize),
     ) -> Result<(WaferMap, TileReport), Error> {
         manifest.validate()?;
+        config.validate()?;
         let n = manifest.tiles.len();
         let files: Vec<PathBuf> = manifest.tiles.iter().map(|t| base_dir.join(&t.file)).collect();
         // Sizes first (headers only), so that each tile is read once, knowing its overlaps.
