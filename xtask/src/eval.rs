@@ -44,7 +44,7 @@ pub struct Gate {
 
 /// The outcome of one task.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Outcome {
+pub(crate) enum Outcome {
     Hit,
     FalseAlarm,
     Miss,
@@ -56,7 +56,7 @@ fn angle_error_deg(a: f64, b: f64) -> f64 {
     ((a - b + 540.0).rem_euclid(360.0) - 180.0).abs()
 }
 
-fn score(truth: &EyeTruth, answer: &Localization, eye_size: (u32, u32)) -> (Outcome, Option<f64>) {
+pub(crate) fn score(truth: &EyeTruth, answer: &Localization, eye_size: (u32, u32)) -> (Outcome, Option<f64>) {
     let c = [(eye_size.0 as f64 - 1.0) / 2.0, (eye_size.1 as f64 - 1.0) / 2.0];
     match (answer.found(), truth.transform) {
         (Some(f), Some(t)) => {
@@ -99,12 +99,12 @@ pub fn wilson(k: usize, n: usize) -> (f64, f64) {
     (((c - h) / d).max(0.0), ((c + h) / d).min(1.0))
 }
 
-fn rate(k: usize, n: usize) -> String {
+pub(crate) fn rate(k: usize, n: usize) -> String {
     let (lo, hi) = wilson(k, n);
     format!("{:.2} % [{:.2}, {:.2}] ({k}/{n})", 100.0 * k as f64 / n.max(1) as f64, 100.0 * lo, 100.0 * hi)
 }
 
-fn quantile(v: &mut [f64], q: f64) -> f64 {
+pub(crate) fn quantile(v: &mut [f64], q: f64) -> f64 {
     if v.is_empty() {
         return f64::NAN;
     }
@@ -113,7 +113,7 @@ fn quantile(v: &mut [f64], q: f64) -> f64 {
 }
 
 /// Builds the map of a wafer (timed), with the given index binning.
-fn build_map(wafer: &Wafer, config: &MapConfig) -> Result<(WaferMap, f64)> {
+pub(crate) fn build_map(wafer: &Wafer, config: &MapConfig) -> Result<(WaferMap, f64)> {
     let (w, h) = wafer.config().map_size;
     let t = Instant::now();
     let map = WaferMap::from_source(w, h, 0.5, config, |x0, y0, tw, th| {

@@ -3,13 +3,16 @@
 //! - `synth`: write a synthetic dataset (BRIEF §4) and its contact sheet;
 //! - `features`: corner repeatability and accuracy per variation;
 //! - `eval`: the main job — localization rates, errors and times on the synthetic wafer;
+//! - `scale`: the cost curve over maps of 64 to 10,000 tiles;
 //! - `fixtures`: rewrite the small checked-in dataset in `fixtures/` that the CLI tests use.
 
 mod eval;
 mod features;
 mod fixtures;
+mod negatives;
 mod progress;
 mod report;
+mod scale;
 mod synth;
 
 use std::path::PathBuf;
@@ -70,6 +73,24 @@ enum Task {
         /// Instead of the evaluation, trace where localization fails on N locatable eye-points.
         #[arg(long)]
         diagnose: Option<u64>,
+        /// Instead of the evaluation, localize N eye-points that must never be found (off-map,
+        /// noise, flat and blank fields, heavy obliteration) and count the false alarms.
+        #[arg(long)]
+        negatives: Option<u64>,
+    },
+    /// How cost grows with the map: maps of 64, 1,000 and 10,000 eye-point-sized tiles (build,
+    /// memory, file, load, query time, hits); writes the table into docs/BENCHMARKS.md and
+    /// docs/img/scale.png.
+    Scale {
+        /// Dataset seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Eye-points timed per map.
+        #[arg(long, default_value_t = 1000)]
+        eyes: u64,
+        /// Only the maps of at most this many tiles.
+        #[arg(long, default_value_t = 10_000)]
+        max_tiles: u32,
     },
     /// Rewrite fixtures/: a 1024 × 768 map, 8 eye-points with truth, and the map as 4 tiles with a manifest.
     Fixtures,
@@ -128,11 +149,22 @@ fn main() -> Result<()> {
             }
             synth::write_dataset(&out, SynthConfig { seed, map_size, ..SynthConfig::default() }, eyes, true)
         }
+        Task::Eval { seed, map_size, negatives: Some(n), .. } => negatives::run(&project_root(), seed, n, map_size),
         Task::Eval { seed, map_size, diagnose: Some(n), variation, .. } => eval::diagnose(
             &eval::EvalOptions { seed, eyes: 0, map_size, side_eyes: 0, timing_eyes: 0, gate: None, variation },
             n,
         ),
-        Task::Eval { seed, eyes, map_size, side_eyes, timing_eyes, quick, diagnose: None, variation } => {
+        Task::Eval {
+            seed,
+            eyes,
+            map_size,
+            side_eyes,
+            timing_eyes,
+            quick,
+            diagnose: None,
+            negatives: None,
+            variation,
+        } => {
             let opts = if quick {
                 eval::EvalOptions {
                     seed,
@@ -160,5 +192,9 @@ fn main() -> Result<()> {
         ),
         Task::Features { seed, eyes, picture: None } => features::run(&project_root(), seed, eyes),
         Task::Fixtures => fixtures::write(&project_root()),
+        Task::Scale { seed, eyes, max_tiles } => {
+            let grids: Vec<(u32, u32)> = scale::GRIDS.iter().copied().filter(|(x, y)| x * y <= max_tiles).collect();
+            scale::run(&project_root(), seed, &grids, eyes)
+        }
     }
 }

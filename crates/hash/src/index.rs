@@ -120,7 +120,8 @@ impl IndexConfig {
 }
 
 /// A stored basis: two map features, `p1 < p2`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, bytemuck::Pod, bytemuck::Zeroable)]
+#[repr(C)]
 pub struct Basis {
     /// First map feature.
     pub p1: u32,
@@ -138,12 +139,19 @@ pub struct HashIndex {
     config: IndexConfig,
     keys: KeySpace,
     grid: ZGrid,
+    #[serde(with = "crate::raw")]
     points: Vec<[f32; 2]>,
+    #[serde(with = "crate::raw")]
     orientations: Vec<f32>,
+    #[serde(with = "crate::raw")]
     bisectors: Vec<f32>,
+    #[serde(with = "crate::raw")]
     bases: Vec<Basis>,
+    #[serde(with = "crate::raw")]
     basis_zkey: Vec<u32>,
+    #[serde(with = "crate::raw")]
     bin_start: Vec<u32>,
+    #[serde(with = "crate::raw")]
     entries: Vec<u32>,
 }
 

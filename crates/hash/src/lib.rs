@@ -22,6 +22,7 @@
 pub mod key;
 
 mod index;
+mod raw;
 mod select;
 
 pub use index::{Basis, HashIndex, IndexConfig, MemoryAccount, Vote, VoteConfig, VoteStats};

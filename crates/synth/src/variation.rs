@@ -284,7 +284,9 @@ fn obliterate(img: &mut [f32], width: u32, height: u32, target: f64, rng: &mut C
     let mut covered = 0.0;
     let (wf, hf) = (width as f32, height as f32);
     let mut shapes = 0;
-    while covered / total < target && shapes < 40 {
+    // The standard mix (targets up to 25 %) stops at 40 shapes; heavy obliteration may take more.
+    let cap = if target > 0.3 { 400 } else { 40 };
+    while covered / total < target && shapes < cap {
         shapes += 1;
         let grey = rng.random_range(1..=255u8);
         let cx = rng.random_range(0.0..wf);

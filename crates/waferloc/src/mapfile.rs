@@ -14,7 +14,7 @@ use crate::map::WaferMap;
 /// The first eight bytes of every map file.
 pub const MAGIC: [u8; 8] = *b"WFLOCMAP";
 /// The format version this build reads and writes.
-pub const FORMAT_VERSION: u32 = 2;
+pub const FORMAT_VERSION: u32 = 3;
 const HEADER: usize = 8 + 4 + 8 + 4;
 
 /// What can go wrong reading or writing a map file. Every variant names the file.
@@ -82,19 +82,29 @@ fn config() -> bincode::config::Configuration {
 /// need inputs that get past the checksum to the decoder.
 pub fn frame_payload(payload: &[u8]) -> Vec<u8> {
     let mut out = Vec::with_capacity(HEADER + payload.len());
-    out.extend_from_slice(&MAGIC);
-    out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
-    out.extend_from_slice(&(payload.len() as u64).to_le_bytes());
-    out.extend_from_slice(&crc32fast::hash(payload).to_le_bytes());
+    out.extend_from_slice(&header(payload));
     out.extend_from_slice(payload);
     out
+}
+
+/// The header of a payload.
+fn header(payload: &[u8]) -> [u8; HEADER] {
+    let mut h = [0u8; HEADER];
+    h[..8].copy_from_slice(&MAGIC);
+    h[8..12].copy_from_slice(&FORMAT_VERSION.to_le_bytes());
+    h[12..20].copy_from_slice(&(payload.len() as u64).to_le_bytes());
+    h[20..24].copy_from_slice(&crc32fast::hash(payload).to_le_bytes());
+    h
 }
 
 impl WaferMap {
     /// The map as map-file bytes (header and payload).
     pub fn to_bytes(&self) -> Result<Vec<u8>, MapFileError> {
-        let payload = bincode::serde::encode_to_vec(self, config()).map_err(|e| MapFileError::Encode(e.to_string()))?;
-        Ok(frame_payload(&payload))
+        Ok(frame_payload(&self.payload()?))
+    }
+
+    fn payload(&self) -> Result<Vec<u8>, MapFileError> {
+        bincode::serde::encode_to_vec(self, config()).map_err(|e| MapFileError::Encode(e.to_string()))
     }
 
     /// A map from map-file bytes; `path` only names the source in errors.
@@ -142,8 +152,14 @@ impl WaferMap {
 
     /// Writes the map file.
     pub fn save(&self, path: &Path) -> Result<(), MapFileError> {
-        let bytes = self.to_bytes()?;
-        fs::write(path, bytes).map_err(|source| MapFileError::Io { path: path.to_path_buf(), source })
+        use std::io::Write;
+        // Header and payload written apart: no second copy of a payload of gigabytes.
+        let payload = self.payload()?;
+        let io = |source| MapFileError::Io { path: path.to_path_buf(), source };
+        let mut f = std::io::BufWriter::new(fs::File::create(path).map_err(io)?);
+        f.write_all(&header(&payload)).map_err(io)?;
+        f.write_all(&payload).map_err(io)?;
+        f.flush().map_err(io)
     }
 
     /// Reads a map file.
