@@ -151,7 +151,9 @@ pub struct HashIndex {
     basis_zkey: Vec<u32>,
     #[serde(with = "crate::raw")]
     bin_start: Vec<u32>,
-    #[serde(with = "crate::raw")]
+    /// Not serialized: map files store the entries apart, read straight into memory
+    /// ([`HashIndex::entries`], [`HashIndex::set_entries`]).
+    #[serde(skip)]
     entries: Vec<u32>,
 }
 
@@ -395,6 +397,17 @@ impl HashIndex {
     /// Number of stored bases.
     pub fn basis_count(&self) -> usize {
         self.bases.len()
+    }
+
+    /// The entries (basis ids), bin after bin. Serializing an index leaves them out: a map file
+    /// writes them apart, as raw words, so that loading reads them straight into place.
+    pub fn entries(&self) -> &[u32] {
+        &self.entries
+    }
+
+    /// Puts back the entries of an index deserialized without them; [`HashIndex::check`] after.
+    pub fn set_entries(&mut self, entries: Vec<u32>) {
+        self.entries = entries;
     }
 
     /// Number of entries.

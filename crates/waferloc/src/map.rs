@@ -130,6 +130,11 @@ impl WaferMap {
         Ok(Self { width, height, pixel_size_um, config: config.clone(), features, index, tree, source: None })
     }
 
+    /// Puts back the index entries a map file stores apart.
+    pub(crate) fn set_entries(&mut self, entries: Vec<u32>) {
+        self.index.set_entries(entries);
+    }
+
     /// Checks the invariants localization relies on (for a map read from a file).
     pub(crate) fn check(&self) -> Result<(), String> {
         if self.width == 0 || self.height == 0 {

@@ -1,12 +1,19 @@
-//! The map file: a header (magic, format version, payload length, CRC-32 of the payload) and the
-//! `WaferMap` serialized with bincode 2 (serde). bincode is flagged unmaintained
+//! The map file. A 24-byte header — magic `WFLOCMAP`, format version, payload length, CRC-32 of
+//! the payload — then the payload: the length of the map's description (u64 LE), the description
+//! (the `WaferMap` serialized with bincode 2 through serde, without the index entries), and the
+//! index entries as raw little-endian `u32` words. bincode is flagged unmaintained
 //! (RUSTSEC-2025-0141) and 3.0.0 on crates.io is a `compile_error!` placeholder; 2.0.1 is pinned.
 //!
+//! The entries are most of a map's bytes (3.4 GB of 3.6 for 10,000 tiles), so they are read
+//! straight from the file into their final place: one copy, checksummed as it goes.
+//!
 //! Loading never panics and never allocates more than the file holds: the header is checked
-//! first (wrong magic, another version, a truncated or padded file, a flipped byte), and the
-//! serde decoder grows containers only as their elements actually decode.
+//! first (wrong magic, another version, a truncated or padded file), every length against the
+//! bytes that remain, the checksum over everything, and the serde decoder grows containers only
+//! as their elements actually decode; then every invariant localization relies on is checked.
 
 use std::fs;
+use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
 use crate::map::WaferMap;
@@ -77,50 +84,69 @@ fn config() -> bincode::config::Configuration {
     bincode::config::standard()
 }
 
-/// A map-file payload behind a valid header (magic, this format version, length, CRC-32): what
-/// [`WaferMap::to_bytes`] writes around the encoded map. Public for tools and fuzzing, which
+/// A map-file payload behind a valid header (magic, this format version, length, CRC-32): the
+/// framing [`WaferMap::to_bytes`] puts around its payload. Public for tools and fuzzing, which
 /// need inputs that get past the checksum to the decoder.
 pub fn frame_payload(payload: &[u8]) -> Vec<u8> {
     let mut out = Vec::with_capacity(HEADER + payload.len());
-    out.extend_from_slice(&header(payload));
+    out.extend_from_slice(&header(payload.len() as u64, crc32fast::hash(payload)));
     out.extend_from_slice(payload);
     out
 }
 
-/// The header of a payload.
-fn header(payload: &[u8]) -> [u8; HEADER] {
+fn header(len: u64, crc: u32) -> [u8; HEADER] {
     let mut h = [0u8; HEADER];
     h[..8].copy_from_slice(&MAGIC);
     h[8..12].copy_from_slice(&FORMAT_VERSION.to_le_bytes());
-    h[12..20].copy_from_slice(&(payload.len() as u64).to_le_bytes());
-    h[20..24].copy_from_slice(&crc32fast::hash(payload).to_le_bytes());
+    h[12..20].copy_from_slice(&len.to_le_bytes());
+    h[20..24].copy_from_slice(&crc.to_le_bytes());
     h
 }
 
-impl WaferMap {
-    /// The map as map-file bytes (header and payload).
-    pub fn to_bytes(&self) -> Result<Vec<u8>, MapFileError> {
-        Ok(frame_payload(&self.payload()?))
+/// The entries as little-endian bytes (a view on little-endian machines, a copy elsewhere).
+fn entry_bytes(entries: &[u32]) -> std::borrow::Cow<'_, [u8]> {
+    if cfg!(target_endian = "little") {
+        std::borrow::Cow::Borrowed(bytemuck::cast_slice(entries))
+    } else {
+        std::borrow::Cow::Owned(entries.iter().flat_map(|e| e.to_le_bytes()).collect())
     }
+}
 
-    fn payload(&self) -> Result<Vec<u8>, MapFileError> {
+impl WaferMap {
+    /// The map's description: everything but the index entries, bincode through serde.
+    fn description(&self) -> Result<Vec<u8>, MapFileError> {
         bincode::serde::encode_to_vec(self, config()).map_err(|e| MapFileError::Encode(e.to_string()))
     }
 
-    /// A map from map-file bytes; `path` only names the source in errors.
-    pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self, MapFileError> {
+    /// Writes the map file, with its `description`, to `out`.
+    fn write_to(&self, description: &[u8], out: &mut impl Write) -> std::io::Result<()> {
+        let entries = entry_bytes(self.index().entries());
+        let meta_len = (description.len() as u64).to_le_bytes();
+        let mut crc = crc32fast::Hasher::new();
+        for part in [&meta_len[..], description, &entries] {
+            crc.update(part);
+        }
+        let len = (8 + description.len() + entries.len()) as u64;
+        out.write_all(&header(len, crc.finalize()))?;
+        out.write_all(&meta_len)?;
+        out.write_all(description)?;
+        out.write_all(&entries)
+    }
+
+    /// Reads a map file of `total` bytes from `input`; `path` names it in errors.
+    fn read_from(input: &mut impl Read, total: u64, path: &Path) -> Result<Self, MapFileError> {
         let path_buf = || path.to_path_buf();
-        if bytes.len() < 8 || bytes[..8] != MAGIC {
+        let io = |source| MapFileError::Io { path: path_buf(), source };
+        let decode = |message: String| MapFileError::Decode { path: path_buf(), message };
+        let mut head = [0u8; HEADER];
+        let got = read_up_to(input, &mut head).map_err(io)?;
+        if got < 8 || head[..8] != MAGIC {
             return Err(MapFileError::NotAMapFile { path: path_buf() });
         }
-        if bytes.len() < HEADER {
-            return Err(MapFileError::Truncated {
-                path: path_buf(),
-                expected: HEADER as u64,
-                actual: bytes.len() as u64,
-            });
+        if got < HEADER {
+            return Err(MapFileError::Truncated { path: path_buf(), expected: HEADER as u64, actual: total });
         }
-        let word = |r: std::ops::Range<usize>| bytes[r].iter().rev().fold(0u64, |acc, &b| acc << 8 | b as u64);
+        let word = |r: std::ops::Range<usize>| head[r].iter().rev().fold(0u64, |acc, &b| acc << 8 | b as u64);
         let version = word(8..12) as u32;
         if version != FORMAT_VERSION {
             return Err(MapFileError::UnsupportedVersion {
@@ -131,42 +157,86 @@ impl WaferMap {
         }
         let len = word(12..20);
         let expected = (HEADER as u64).saturating_add(len);
-        if expected != bytes.len() as u64 {
-            return Err(MapFileError::Truncated { path: path_buf(), expected, actual: bytes.len() as u64 });
+        if expected != total {
+            return Err(MapFileError::Truncated { path: path_buf(), expected, actual: total });
         }
-        let payload = &bytes[HEADER..];
-        if crc32fast::hash(payload) != word(20..24) as u32 {
+        let mut crc = crc32fast::Hasher::new();
+        let mut meta_len = [0u8; 8];
+        if len < 8 {
+            return Err(decode(format!("payload of {len} bytes holds no description length")));
+        }
+        input.read_exact(&mut meta_len).map_err(io)?;
+        crc.update(&meta_len);
+        let meta_len = u64::from_le_bytes(meta_len);
+        let rest = len - 8;
+        if meta_len > rest || (rest - meta_len) % 4 != 0 {
+            return Err(decode(format!("description of {meta_len} bytes does not fit a payload of {len}")));
+        }
+        // Both allocations are bounded by the file's own size, checked above.
+        let mut description = vec![0u8; meta_len as usize];
+        input.read_exact(&mut description).map_err(io)?;
+        crc.update(&description);
+        let mut entries = vec![0u32; ((rest - meta_len) / 4) as usize];
+        input.read_exact(bytemuck::cast_slice_mut(&mut entries)).map_err(io)?;
+        crc.update(bytemuck::cast_slice(&entries));
+        if crc.finalize() != word(20..24) as u32 {
             return Err(MapFileError::Corrupt { path: path_buf() });
         }
-        let (map, used): (WaferMap, usize) = bincode::serde::decode_from_slice(payload, config())
-            .map_err(|e| MapFileError::Decode { path: path_buf(), message: e.to_string() })?;
-        if used != payload.len() {
-            return Err(MapFileError::Decode {
-                path: path_buf(),
-                message: format!("{} trailing bytes", payload.len() - used),
-            });
+        if cfg!(target_endian = "big") {
+            entries.iter_mut().for_each(|e| *e = u32::from_le(*e));
         }
-        map.check().map_err(|message| MapFileError::Decode { path: path_buf(), message })?;
+        let (mut map, used): (WaferMap, usize) =
+            bincode::serde::decode_from_slice(&description, config()).map_err(|e| decode(e.to_string()))?;
+        if used != description.len() {
+            return Err(decode(format!("{} trailing bytes", description.len() - used)));
+        }
+        map.set_entries(entries);
+        map.check().map_err(decode)?;
         Ok(map)
+    }
+
+    /// The map as map-file bytes (header and payload).
+    pub fn to_bytes(&self) -> Result<Vec<u8>, MapFileError> {
+        let mut out = Vec::new();
+        self.write_to(&self.description()?, &mut out).map_err(|e| MapFileError::Encode(e.to_string()))?;
+        Ok(out)
+    }
+
+    /// A map from map-file bytes; `path` only names the source in errors.
+    pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self, MapFileError> {
+        Self::read_from(&mut std::io::Cursor::new(bytes), bytes.len() as u64, path)
     }
 
     /// Writes the map file.
     pub fn save(&self, path: &Path) -> Result<(), MapFileError> {
-        use std::io::Write;
-        // Header and payload written apart: no second copy of a payload of gigabytes.
-        let payload = self.payload()?;
         let io = |source| MapFileError::Io { path: path.to_path_buf(), source };
+        let description = self.description()?;
         let mut f = std::io::BufWriter::new(fs::File::create(path).map_err(io)?);
-        f.write_all(&header(&payload)).map_err(io)?;
-        f.write_all(&payload).map_err(io)?;
+        self.write_to(&description, &mut f).map_err(io)?;
         f.flush().map_err(io)
     }
 
     /// Reads a map file.
     pub fn load(path: &Path) -> Result<Self, MapFileError> {
-        let bytes = fs::read(path).map_err(|source| MapFileError::Io { path: path.to_path_buf(), source })?;
-        Self::from_bytes(&bytes, path)
+        let io = |source| MapFileError::Io { path: path.to_path_buf(), source };
+        let mut f = fs::File::open(path).map_err(io)?;
+        let total = f.metadata().map_err(io)?.len();
+        Self::read_from(&mut f, total, path)
     }
+}
+
+/// Reads as much of `buf` as the input holds; returns how much.
+fn read_up_to(input: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
+    let mut got = 0;
+    while got < buf.len() {
+        match input.read(&mut buf[got..]) {
+            Ok(0) => break,
+            Ok(n) => got += n,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(got)
 }
 
 #[cfg(test)]
@@ -200,6 +270,30 @@ mod tests {
         assert_eq!(back.features(), map.features());
     }
 
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig { cases: 32, ..Default::default() })]
+
+        /// Any map written and read back is the same map, byte for byte.
+        #[test]
+        fn map_file_round_trip_is_the_identity(
+            corners in proptest::collection::vec((4.0f32..296.0, 4.0f32..236.0, -0.78f32..0.78, -3.1f32..3.1), 0..80),
+            pixel in 0.05f64..5.0,
+        ) {
+            let features: Vec<crate::Corner> = corners
+                .iter()
+                .map(|&(x, y, o, b)| crate::Corner { x, y, strength: 1.0, orientation: o, bisector: b })
+                .collect();
+            let map = WaferMap::from_features(300, 240, pixel, &MapConfig::default(), features).unwrap()
+                .with_source(crate::MapSource::Image { path: "some/map.png".into() });
+            let bytes = map.to_bytes().unwrap();
+            let back = WaferMap::from_bytes(&bytes, Path::new("p.wlm")).unwrap();
+            proptest::prop_assert_eq!(back.features(), map.features());
+            proptest::prop_assert_eq!(back.index().entries(), map.index().entries());
+            proptest::prop_assert_eq!(back.source(), map.source());
+            proptest::prop_assert_eq!(back.to_bytes().unwrap(), bytes);
+        }
+    }
+
     #[test]
     fn bad_files_are_clear_errors() {
         let bytes = small_map().to_bytes().unwrap();
@@ -223,12 +317,14 @@ mod tests {
         let mut v = bytes.clone();
         v[12..20].copy_from_slice(&u64::MAX.to_le_bytes());
         check(&v, "truncated");
-        // A payload that passes the checksum but claims a huge vector: no giant allocation.
-        let mut v = bytes[..HEADER].to_vec();
-        let payload = [0xFBu8, 0xFF, 0xFF, 0xFF, 0xFF, 0x00];
-        v[12..20].copy_from_slice(&(payload.len() as u64).to_le_bytes());
-        v[20..24].copy_from_slice(&crc32fast::hash(&payload).to_le_bytes());
-        v.extend_from_slice(&payload);
+        // A payload that passes the checksum but whose description claims a huge vector: no
+        // giant allocation.
+        let description = [0xFBu8, 0xFF, 0xFF, 0xFF, 0xFF, 0x00, 0, 0];
+        let payload = [&(description.len() as u64).to_le_bytes()[..], &description].concat();
+        let v = frame_payload(&payload);
         check(&v, "does not decode");
+        // A description length beyond the payload.
+        let payload = [&u64::MAX.to_le_bytes()[..], &[0u8; 16]].concat();
+        check(&frame_payload(&payload), "does not fit");
     }
 }
