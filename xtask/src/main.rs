@@ -91,6 +91,9 @@ enum Task {
         /// Only the maps of at most this many tiles.
         #[arg(long, default_value_t = 10_000)]
         max_tiles: u32,
+        /// Keep the map files in target/scale/ (map-<tiles>.wlm) instead of deleting them.
+        #[arg(long)]
+        keep: bool,
     },
     /// Rewrite fixtures/: a 1024 × 768 map, 8 eye-points with truth, and the map as 4 tiles with a manifest.
     Fixtures,
@@ -192,9 +195,9 @@ fn main() -> Result<()> {
         ),
         Task::Features { seed, eyes, picture: None } => features::run(&project_root(), seed, eyes),
         Task::Fixtures => fixtures::write(&project_root()),
-        Task::Scale { seed, eyes, max_tiles } => {
+        Task::Scale { seed, eyes, max_tiles, keep } => {
             let grids: Vec<(u32, u32)> = scale::GRIDS.iter().copied().filter(|(x, y)| x * y <= max_tiles).collect();
-            scale::run(&project_root(), seed, &grids, eyes)
+            scale::run(&project_root(), seed, &grids, eyes, keep)
         }
     }
 }

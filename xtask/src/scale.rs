@@ -58,7 +58,7 @@ fn reset_peak_rss() {
 /// The tile grids: 8 × 8, 40 × 25 and 100 × 100.
 pub const GRIDS: [(u32, u32); 3] = [(8, 8), (40, 25), (100, 100)];
 
-pub fn run(root: &Path, seed: u64, grids: &[(u32, u32)], eyes: u64) -> Result<()> {
+pub fn run(root: &Path, seed: u64, grids: &[(u32, u32)], eyes: u64, keep: bool) -> Result<()> {
     let dir = root.join("target/scale");
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let mut rows = Vec::new();
@@ -81,7 +81,9 @@ pub fn run(root: &Path, seed: u64, grids: &[(u32, u32)], eyes: u64) -> Result<()
         let map = WaferMap::load(&file)?;
         let load_s = t.elapsed().as_secs_f64();
         let peak = peak_rss_mib();
-        let _ = std::fs::remove_file(&file);
+        if !keep {
+            let _ = std::fs::remove_file(&file);
+        }
         eprintln!(
             "  built in {build_s:.1} s, saved in {save_s:.1} s, loaded in {load_s:.2} s; timing {eyes} eye-points ..."
         );

@@ -345,8 +345,15 @@ fn info(path: &Path) -> Result<()> {
     writeln!(out, "index entries   {} in {} bins", m.index().entry_count(), m.index().bin_count())?;
     writeln!(out, "index bytes     {} ({:.1} MiB)", mem.total(), mem.total() as f64 / 1048576.0)?;
     match m.source() {
-        Some(MapSource::Image { path }) => writeln!(out, "source          image {}", path.display())?,
-        Some(MapSource::Tiles { tiles }) => writeln!(out, "source          {} tiles", tiles.len())?,
+        Some(MapSource::Image { path }) => {
+            writeln!(out, "models          1 stitched image")?;
+            writeln!(out, "source          image {}", path.display())?;
+        }
+        Some(MapSource::Tiles { tiles }) => {
+            writeln!(out, "models          {} tiles", tiles.len())?;
+            let first = tiles.first().map_or(String::new(), |t| format!(", first {}", t.file.display()));
+            writeln!(out, "source          {} tiles{first}", tiles.len())?;
+        }
         None => writeln!(out, "source          unknown (no pictures without --map-image)")?,
     }
     writeln!(out, "build config    {}", serde_json::to_string(m.config())?)?;

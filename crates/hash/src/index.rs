@@ -363,22 +363,25 @@ impl HashIndex {
         if self.bin_start.len() != self.keys.len() + 1 {
             return Err(format!("{} bin offsets for {} bins", self.bin_start.len(), self.keys.len()));
         }
-        if self.bin_start.windows(2).any(|w| w[0] > w[1])
-            || self.bin_start.last().copied() != Some(self.entries.len() as u32)
-        {
+        // Folds, not short-circuiting searches: these run over hundreds of millions of words
+        // when a large map loads, and folds vectorise.
+        let ascending = |v: &[u32]| v.windows(2).fold(true, |ok, w| ok & (w[0] <= w[1]));
+        if !ascending(&self.bin_start) || self.bin_start.last().copied() != Some(self.entries.len() as u32) {
             return Err("bin offsets out of order or out of range".into());
         }
         let n = self.points.len();
         if self.orientations.len() != n || self.bisectors.len() != n {
             return Err("per-feature arrays differ in length".into());
         }
-        if self.basis_zkey.len() != self.bases.len() || self.basis_zkey.windows(2).any(|w| w[0] > w[1]) {
+        if self.basis_zkey.len() != self.bases.len() || !ascending(&self.basis_zkey) {
             return Err("basis keys missing or out of order".into());
         }
-        if self.bases.iter().any(|b| b.p1 as usize >= n || b.p2 as usize >= n) {
+        let top_point = self.bases.iter().fold(0u32, |m, b| m.max(b.p1).max(b.p2));
+        if !self.bases.is_empty() && top_point as usize >= n {
             return Err("a basis names a feature that does not exist".into());
         }
-        if self.entries.iter().any(|&e| e as usize >= self.bases.len()) {
+        let top_basis = self.entries.iter().fold(0u32, |m, &e| m.max(e));
+        if !self.entries.is_empty() && top_basis as usize >= self.bases.len() {
             return Err("an entry names a basis that does not exist".into());
         }
         Ok(())

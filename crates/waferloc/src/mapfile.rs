@@ -133,8 +133,14 @@ impl WaferMap {
         out.write_all(&entries)
     }
 
-    /// Reads a map file of `total` bytes from `input`; `path` names it in errors.
-    fn read_from(input: &mut impl Read, total: u64, path: &Path) -> Result<Self, MapFileError> {
+    /// Reads a map file of `total` bytes from `input`; `path` names it in errors. The entries
+    /// are read by `read_entries(buffer, offset in the file)`, which returns their checksum.
+    fn read_from(
+        input: &mut impl Read,
+        total: u64,
+        path: &Path,
+        read_entries: impl FnOnce(&mut [u32], u64) -> std::io::Result<crc32fast::Hasher>,
+    ) -> Result<Self, MapFileError> {
         let path_buf = || path.to_path_buf();
         let io = |source| MapFileError::Io { path: path_buf(), source };
         let decode = |message: String| MapFileError::Decode { path: path_buf(), message };
@@ -177,8 +183,7 @@ impl WaferMap {
         input.read_exact(&mut description).map_err(io)?;
         crc.update(&description);
         let mut entries = vec![0u32; ((rest - meta_len) / 4) as usize];
-        input.read_exact(bytemuck::cast_slice_mut(&mut entries)).map_err(io)?;
-        crc.update(bytemuck::cast_slice(&entries));
+        crc.combine(&read_entries(&mut entries, HEADER as u64 + 8 + meta_len).map_err(io)?);
         if crc.finalize() != word(20..24) as u32 {
             return Err(MapFileError::Corrupt { path: path_buf() });
         }
@@ -204,7 +209,16 @@ impl WaferMap {
 
     /// A map from map-file bytes; `path` only names the source in errors.
     pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self, MapFileError> {
-        Self::read_from(&mut std::io::Cursor::new(bytes), bytes.len() as u64, path)
+        Self::read_from(&mut std::io::Cursor::new(bytes), bytes.len() as u64, path, |entries, offset| {
+            // read_from has checked that the entries fill the rest of the bytes.
+            let from = bytes.get(offset as usize..).unwrap_or_default();
+            let dst: &mut [u8] = bytemuck::cast_slice_mut(entries);
+            let n = dst.len().min(from.len());
+            dst[..n].copy_from_slice(&from[..n]);
+            let mut crc = crc32fast::Hasher::new();
+            crc.update(&dst[..n]);
+            Ok(crc)
+        })
     }
 
     /// Writes the map file.
@@ -217,12 +231,74 @@ impl WaferMap {
     }
 
     /// Reads a map file.
+    ///
+    /// The entries — most of the file — are read in a few parallel pieces straight into place,
+    /// each checksummed by its own thread (CRC-32 pieces combine): loading costs about one copy
+    /// of the file, spread over the cores.
     pub fn load(path: &Path) -> Result<Self, MapFileError> {
         let io = |source| MapFileError::Io { path: path.to_path_buf(), source };
         let mut f = fs::File::open(path).map_err(io)?;
         let total = f.metadata().map_err(io)?.len();
-        Self::read_from(&mut f, total, path)
+        let file = f.try_clone().map_err(io)?;
+        Self::read_from(&mut f, total, path, |entries, offset| read_in_pieces(&file, entries, offset, 64 << 20))
     }
+}
+
+/// Reads `entries` from `file` at `offset` in pieces of at least `min_piece` bytes on parallel
+/// threads; their checksum.
+#[cfg(unix)]
+fn read_in_pieces(
+    file: &fs::File,
+    entries: &mut [u32],
+    offset: u64,
+    min_piece: usize,
+) -> std::io::Result<crc32fast::Hasher> {
+    use std::os::unix::fs::FileExt;
+    let bytes: &mut [u8] = bytemuck::cast_slice_mut(entries);
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(8);
+    // Pieces of at least `min_piece` (a whole number of words): small maps are read in one.
+    let piece = bytes.len().div_ceil(threads).max(min_piece).div_ceil(4) * 4;
+    let crcs: Vec<std::io::Result<crc32fast::Hasher>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = bytes
+            .chunks_mut(piece)
+            .enumerate()
+            .map(|(k, chunk)| {
+                scope.spawn(move || {
+                    file.read_exact_at(chunk, offset + (k * piece) as u64)?;
+                    let mut crc = crc32fast::Hasher::new();
+                    crc.update(chunk);
+                    Ok(crc)
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|_| Err(std::io::Error::other("a reading thread panicked"))))
+            .collect()
+    });
+    let mut crc = crc32fast::Hasher::new();
+    for c in crcs {
+        crc.combine(&c?);
+    }
+    Ok(crc)
+}
+
+/// Reads `entries` from `file` at `offset`; their checksum.
+#[cfg(not(unix))]
+fn read_in_pieces(
+    file: &fs::File,
+    entries: &mut [u32],
+    offset: u64,
+    _min_piece: usize,
+) -> std::io::Result<crc32fast::Hasher> {
+    use std::io::{Seek, SeekFrom};
+    let mut f = file;
+    f.seek(SeekFrom::Start(offset))?;
+    let bytes: &mut [u8] = bytemuck::cast_slice_mut(entries);
+    f.read_exact(bytes)?;
+    let mut crc = crc32fast::Hasher::new();
+    crc.update(bytes);
+    Ok(crc)
 }
 
 /// Reads as much of `buf` as the input holds; returns how much.
@@ -268,6 +344,12 @@ mod tests {
         let back = WaferMap::from_bytes(&bytes, Path::new("m.wlm")).unwrap();
         assert_eq!(back.to_bytes().unwrap(), bytes);
         assert_eq!(back.features(), map.features());
+        // And through a file, whose entries load in pieces.
+        let file = std::env::temp_dir().join(format!("waferloc-mapfile-{}.wlm", std::process::id()));
+        map.save(&file).unwrap();
+        assert_eq!(std::fs::read(&file).unwrap(), bytes);
+        assert_eq!(WaferMap::load(&file).unwrap().to_bytes().unwrap(), bytes);
+        std::fs::remove_file(&file).ok();
     }
 
     proptest::proptest! {
@@ -292,6 +374,21 @@ mod tests {
             proptest::prop_assert_eq!(back.source(), map.source());
             proptest::prop_assert_eq!(back.to_bytes().unwrap(), bytes);
         }
+    }
+
+    #[test]
+    fn entries_read_in_pieces_equal_one_read() {
+        let words: Vec<u32> = (0..100_003u32).map(|i| i.wrapping_mul(2_654_435_761)).collect();
+        let file = std::env::temp_dir().join(format!("waferloc-pieces-{}.bin", std::process::id()));
+        let mut bytes = vec![7u8; 13];
+        bytes.extend(words.iter().flat_map(|w| w.to_le_bytes()));
+        std::fs::write(&file, &bytes).unwrap();
+        let f = std::fs::File::open(&file).unwrap();
+        let mut back = vec![0u32; words.len()];
+        let crc = read_in_pieces(&f, &mut back, 13, 4096).unwrap();
+        assert_eq!(back, words);
+        assert_eq!(crc.finalize(), crc32fast::hash(&bytes[13..]));
+        std::fs::remove_file(&file).ok();
     }
 
     #[test]
