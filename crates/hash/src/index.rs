@@ -357,6 +357,7 @@ impl HashIndex {
     /// and id in range, bins in order, the key space the config's. `Err` says what is wrong.
     pub fn check(&self) -> Result<(), String> {
         self.config.validate().map_err(|e| e.to_string())?;
+        self.grid.check()?;
         if self.keys != self.config.key_space() {
             return Err("key space does not match the index config".into());
         }

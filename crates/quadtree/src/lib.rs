@@ -94,6 +94,15 @@ impl ZGrid {
         Self { cell_px, levels }
     }
 
+    /// Checks what [`ZGrid::new`] guarantees (for a grid read from a file): at most 16 levels,
+    /// a finite cell of at least 1 px.
+    pub fn check(&self) -> Result<(), String> {
+        if self.levels > 16 || !(self.cell_px.is_finite() && self.cell_px >= 1.0) {
+            return Err(format!("grid of {} levels with {} px cells", self.levels, self.cell_px));
+        }
+        Ok(())
+    }
+
     /// Cells per side.
     pub fn side(&self) -> u32 {
         1 << self.levels
@@ -214,6 +223,7 @@ impl<T> LinearQuadtree<T> {
 
     /// Checks that keys match positions and are sorted (for a tree read from a file).
     pub fn check(&self) -> Result<(), String> {
+        self.grid.check()?;
         if self.keys.len() != self.items.len() {
             return Err("keys and items differ in length".into());
         }
