@@ -43,7 +43,8 @@ impl WindowSpec {
     fn window(&self) -> Result<Window, String> {
         match self {
             WindowSpec::Text(s) => parse_window(s),
-            WindowSpec::Pair([c, d]) => parse_window(&format!("{c}±{d}")),
+            // Checked with the rest of the prior.
+            WindowSpec::Pair([c, d]) => Ok(Window::new(*c, *d)),
         }
     }
 }

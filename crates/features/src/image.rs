@@ -61,6 +61,33 @@ impl GrayImage {
     pub fn get(&self, x: u32, y: u32) -> f32 {
         self.data[y as usize * self.width as usize + x as usize]
     }
+
+    /// The `w × h` window whose top-left pixel is `(x0, y0)`, edge pixels repeated where it
+    /// leaves the image (zeros for an empty image).
+    ///
+    /// ```
+    /// use waferloc_features::GrayImage;
+    /// let img = GrayImage::new(2, 2, vec![1.0, 2.0, 3.0, 4.0]).unwrap();
+    /// assert_eq!(img.crop(1, 0, 2, 2).pixels(), &[2.0, 2.0, 4.0, 4.0]);
+    /// ```
+    pub fn crop(&self, x0: i64, y0: i64, w: u32, h: u32) -> GrayImage {
+        let (iw, ih) = (self.width as i64, self.height as i64);
+        let mut data = Vec::with_capacity(w as usize * h as usize);
+        if iw == 0 || ih == 0 {
+            data.resize(w as usize * h as usize, 0.0);
+            return GrayImage { width: w, height: h, data };
+        }
+        let inside = x0 >= 0 && x0 + w as i64 <= iw;
+        for y in 0..h as i64 {
+            let row = (y0 + y).clamp(0, ih - 1) * iw;
+            if inside {
+                data.extend_from_slice(&self.data[(row + x0) as usize..(row + x0 + w as i64) as usize]);
+            } else {
+                data.extend((0..w as i64).map(|x| self.data[(row + (x0 + x).clamp(0, iw - 1)) as usize]));
+            }
+        }
+        GrayImage { width: w, height: h, data }
+    }
 }
 
 /// A normalised, symmetric Gaussian kernel of standard deviation `sigma` (radius ⌈3σ⌉).

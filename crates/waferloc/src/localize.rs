@@ -364,8 +364,7 @@ impl<'m> Localizer<'m> {
         let eye_features =
             EyeFeatures::new(eye_pts, field)?.with_directions(corners.iter().map(|c| c.bisector as f64).collect());
         let [s_lo, s_hi] = self.map.index().config().scale_range;
-        let s_max = self.map.index().config().scale_range[1];
-        let reach = s_max * (field.0 as f64).hypot(field.1 as f64) / 2.0;
+        let reach = s_hi * (field.0 as f64).hypot(field.1 as f64) / 2.0;
         let filter = region.map(|r| self.map.index().region_filter(&r.grown(reach)));
         let mut scored: Vec<Scored> = Vec::new();
         let mut votes: Vec<Vote> = Vec::new();

@@ -81,12 +81,7 @@ impl WaferMap {
         Self::from_source(w, h, pixel_size_um, config, |x0, y0, tw, th| {
             done += 1;
             progress(done, pieces);
-            let mut px = Vec::with_capacity(tw as usize * th as usize);
-            for y in y0..y0 + th {
-                let row = &image.pixels()[(y * w + x0) as usize..(y * w + x0 + tw) as usize];
-                px.extend_from_slice(row);
-            }
-            GrayImage::new(tw, th, px)
+            Ok(image.crop(x0 as i64, y0 as i64, tw, th))
         })
     }
 

@@ -243,12 +243,7 @@ impl MapPixels {
                     if let std::collections::hash_map::Entry::Vacant(e) = self.cache.entry(i) {
                         e.insert(read_image(&tiles[i].file)?);
                     }
-                    let owner = |x: f64, y: f64| {
-                        let d = rects[i].depth([x, y]);
-                        !hits
-                            .iter()
-                            .any(|&j| j != i && (rects[j].depth([x, y]) > d || (rects[j].depth([x, y]) == d && j < i)))
-                    };
+                    let owner = |x: f64, y: f64| owns(&rects, i, &hits, [x, y]);
                     paint(&mut px, (x0, y0, w, h), &self.cache[&i], (tiles[i].x, tiles[i].y), owner);
                 }
             }
@@ -434,7 +429,7 @@ impl WaferMap {
             }
             let (w, h) = (img.width(), img.height());
             let found = detect_corners_tiled(w, h, config.tile_px.max(64), &config.detector, |x0, y0, tw, th| {
-                crop(&img, x0 as i64, y0 as i64, tw, th)
+                Ok(img.crop(x0 as i64, y0 as i64, tw, th))
             })?;
             corners.push(found);
             for (k, &(a, b, win)) in pairs.iter().enumerate() {
@@ -497,12 +492,7 @@ impl WaferMap {
             let r = placed[i];
             for c in tile_corners {
                 let p = [c.x as f64 + r.x0, c.y as f64 + r.y0];
-                let own = r.depth(p);
-                let owned_elsewhere = near[i].iter().any(|&j| {
-                    let d = placed[j].depth(p);
-                    d > own || (d == own && j < i)
-                });
-                if owned_elsewhere {
+                if !owns(&placed, i, &near[i], p) {
                     duplicates_dropped += 1;
                 } else if p[0] >= 0.0 && p[1] >= 0.0 && p[0] < width - 0.5 && p[1] < height - 0.5 {
                     features.push(Corner { x: p[0] as f32, y: p[1] as f32, ..c });
@@ -530,6 +520,17 @@ impl WaferMap {
         };
         Ok((map, report))
     }
+}
+
+/// True when tile `i` owns map point `p` among the tiles `others` (which may include `i`): the
+/// point lies deepest in it, farthest from its edges, ties going to the lower index. Corners of
+/// overlaps are kept, and pixels of pictures drawn, by their owner only.
+fn owns(rects: &[Rect], i: usize, others: &[usize], p: [f64; 2]) -> bool {
+    let own = rects[i].depth(p);
+    !others.iter().any(|&j| {
+        let d = rects[j].depth(p);
+        j != i && (d > own || (d == own && j < i))
+    })
 }
 
 /// Pairs `(a, b)`, `a < b`, of rectangles that overlap, found through a grid of buckets.
@@ -568,19 +569,6 @@ fn limit_window(r: Rect, side: f64) -> Rect {
     Rect { x0: (cx - hw).floor(), y0: (cy - hh).floor(), x1: (cx + hw).floor(), y1: (cy + hh).floor() }
 }
 
-/// `w × h` px of `img` from `(x0, y0)`, edge pixels repeated outside it.
-fn crop(img: &GrayImage, x0: i64, y0: i64, w: u32, h: u32) -> Result<GrayImage, waferloc_features::FeatureError> {
-    let (iw, ih) = (img.width() as i64, img.height() as i64);
-    let mut px = Vec::with_capacity(w as usize * h as usize);
-    for y in 0..h as i64 {
-        let sy = (y0 + y).clamp(0, ih - 1);
-        for x in 0..w as i64 {
-            px.push(img.get((x0 + x).clamp(0, iw - 1) as u32, sy as u32));
-        }
-    }
-    GrayImage::new(w, h, px)
-}
-
 /// A piece of a tile cut for registration: the window (grown by `margin`) in the tile's own px.
 struct Piece {
     image: GrayImage,
@@ -596,9 +584,9 @@ impl Piece {
         let rounding = [x0 as f64 - exact[0], y0 as f64 - exact[1]];
         let w = (window.x1 - window.x0 + 2.0 * margin).round().max(1.0) as u32;
         let h = (window.y1 - window.y0 + 2.0 * margin).round().max(1.0) as u32;
-        // The window lies inside both tiles at their stage positions, so clamping never bites
-        // but for the sub-pixel part of a fractional stage position.
-        let image = crop(img, x0, y0, w, h).unwrap_or_else(|_| GrayImage::new(0, 0, Vec::new()).expect("empty"));
+        // The window lies inside both tiles at their stage positions, so the edge repeat never
+        // bites but for the sub-pixel part of a fractional stage position.
+        let image = img.crop(x0, y0, w, h);
         Self { image, margin: margin as i64, rounding }
     }
 }
