@@ -56,25 +56,39 @@ fn angle_error_deg(a: f64, b: f64) -> f64 {
     ((a - b + 540.0).rem_euclid(360.0) - 180.0).abs()
 }
 
-pub(crate) fn score(truth: &EyeTruth, answer: &Localization, eye_size: (u32, u32)) -> (Outcome, Option<f64>) {
+/// Where the truth puts the centre of an on-map eye-point of `eye_size`, map px.
+pub(crate) fn truth_centre(truth: &EyeTruth, eye_size: (u32, u32)) -> Option<[f64; 2]> {
     let c = [(eye_size.0 as f64 - 1.0) / 2.0, (eye_size.1 as f64 - 1.0) / 2.0];
-    match (answer.found(), truth.transform) {
-        (Some(f), Some(t)) => {
-            let truth_center = [t[0] * c[0] - t[1] * c[1] + t[2], t[1] * c[0] + t[0] * c[1] + t[3]];
-            let err = (f.center[0] - truth_center[0]).hypot(f.center[1] - truth_center[1]);
+    truth.transform.map(|t| [t[0] * c[0] - t[1] * c[1] + t[2], t[1] * c[0] + t[0] * c[1] + t[3]])
+}
+
+/// Scores an answer against the truth: a hit is within 2 px, 1° and 1 % of it.
+pub(crate) fn score(truth: &EyeTruth, answer: &Localization, eye_size: (u32, u32)) -> (Outcome, Option<f64>) {
+    score_pose(truth, answer.found().map(|f| (f.center, f.angle_deg, f.scale)), eye_size)
+}
+
+/// Scores a pose found — `(centre, angle in degrees, scale)` — or none, against the truth.
+pub(crate) fn score_pose(
+    truth: &EyeTruth,
+    found: Option<([f64; 2], f64, f64)>,
+    eye_size: (u32, u32),
+) -> (Outcome, Option<f64>) {
+    match (found, truth.transform, truth_centre(truth, eye_size)) {
+        (Some((center, angle_deg, scale)), Some(t), Some(truth_center)) => {
+            let err = (center[0] - truth_center[0]).hypot(center[1] - truth_center[1]);
             let ta = t[1].atan2(t[0]).to_degrees();
-            let da = angle_error_deg(f.angle_deg, ta);
+            let da = angle_error_deg(angle_deg, ta);
             let ts = t[0].hypot(t[1]);
-            let ds = (f.scale / ts - 1.0).abs();
+            let ds = (scale / ts - 1.0).abs();
             if err <= 2.0 && da <= 1.0 && ds <= 0.01 {
                 (Outcome::Hit, Some(err))
             } else {
                 (Outcome::FalseAlarm, Some(err))
             }
         }
-        (Some(_), None) => (Outcome::FalseAlarm, None),
-        (None, Some(_)) => (Outcome::Miss, None),
-        (None, None) => (Outcome::CorrectRejection, None),
+        (Some(_), _, _) => (Outcome::FalseAlarm, None),
+        (None, Some(_), _) => (Outcome::Miss, None),
+        (None, None, _) => (Outcome::CorrectRejection, None),
     }
 }
 
@@ -494,15 +508,7 @@ fn side_studies(
     let mut md = String::new();
     let mut json = serde_json::Map::new();
     // Rehashed vs plain: same bin count, same eye-points.
-    let plain_cfg = MapConfig {
-        index: waferloc::IndexConfig {
-            binning: waferloc::Binning::Plain,
-            bins_a: 42,
-            bins_b: 42,
-            ..map_config.index.clone()
-        },
-        ..map_config.clone()
-    };
+    let plain_cfg = MapConfig { index: map_config.index.plain_counterpart(), ..map_config.clone() };
     let plain =
         WaferMap::from_features(map.width(), map.height(), map.pixel_size_um(), &plain_cfg, map.features().to_vec())?;
     md.push_str(&format!("## Rehashed vs plain bins ({n} eye-points, {} bases)\n\n| binning | bins | hit | false alarm | miss | bins visited per eye | entries visited per eye |\n|---|---|---|---|---|---|---|\n", k + 1));

@@ -2,14 +2,18 @@
 //!
 //! - `synth`: write a synthetic dataset (BRIEF §4) and its contact sheet;
 //! - `features`: corner repeatability and accuracy per variation;
-//! - `eval`: the main job — localization rates, errors and times on the synthetic wafer;
+//! - `eval`: the main job — localization rates, errors and times on the synthetic wafer (with
+//!   `--negatives`, `--incremental`, `--track`: the studies of false alarms, prior regions and
+//!   stage-path tracking);
 //! - `scale`: the cost curve over maps of 64 to 10,000 tiles;
 //! - `fixtures`: rewrite the small checked-in dataset in `fixtures/` that the CLI tests use.
 
 mod eval;
 mod features;
 mod fixtures;
+mod incremental;
 mod negatives;
+mod ngc;
 mod progress;
 mod report;
 mod scale;
@@ -28,6 +32,8 @@ struct Cli {
     task: Task,
 }
 
+// Parsed once per run: the size of the eval variant costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand)]
 enum Task {
     /// Write a synthetic dataset: map.png, eyes/NNNNNN.png, truth.jsonl, meta.json, contact-sheet.png.
@@ -51,18 +57,19 @@ enum Task {
         /// Dataset seed (tune on 1; report 2 and 3 too).
         #[arg(long, default_value_t = 1)]
         seed: u64,
-        /// Eye-points in the main pass.
-        #[arg(long, default_value_t = 10_000)]
-        eyes: u64,
+        /// Eye-points in the main pass (default 10,000; with --baseline ngc, 300 per case).
+        #[arg(long)]
+        eyes: Option<u64>,
         /// Map size in px, `W,H`.
         #[arg(long, default_value = "4096,4096", value_parser = parse_size)]
         map_size: (u32, u32),
         /// Eye-points of each side study (plain bins, each variation alone); 0 skips them.
         #[arg(long, default_value_t = 1000)]
         side_eyes: u64,
-        /// Eye-points timed one by one on one thread.
-        #[arg(long, default_value_t = 500)]
-        timing_eyes: u64,
+        /// Eye-points timed one by one on one thread (default 500; with --baseline ngc, 30 per case;
+        /// with --incremental, 100; with --track, 100 timed absolutely beside the scan).
+        #[arg(long)]
+        timing_eyes: Option<u64>,
         /// The CI regression run: 1,000 eye-points, no side studies, and fail outside the gates.
         #[arg(long)]
         quick: bool,
@@ -77,6 +84,22 @@ enum Task {
         /// noise, flat and blank fields, heavy obliteration) and count the false alarms.
         #[arg(long)]
         negatives: Option<u64>,
+        /// Instead of the evaluation, localize N on-map eye-points absolutely and inside prior
+        /// regions 1 to 16 fields wide (and one excluding the truth): rates, entries visited, times.
+        #[arg(long)]
+        incremental: Option<u64>,
+        /// Instead of the evaluation, track a serpentine scan of N fields, each answer seeding the
+        /// next eye-point's region, absolute search after a miss.
+        #[arg(long)]
+        track: Option<u64>,
+        /// Instead of the evaluation, compare waferloc with a baseline on the same map and
+        /// eye-points: `ngc` (zero-mean normalized grey correlation by FFT, translation only).
+        #[arg(long, value_parser = ["ngc"])]
+        baseline: Option<String>,
+        /// With --incremental or --track: read the map from this file (built from the same seed
+        /// and --map-size), or build it and write it there when the file does not exist yet.
+        #[arg(long)]
+        map_file: Option<PathBuf>,
     },
     /// How cost grows with the map: maps of 64, 1,000 and 10,000 eye-point-sized tiles (build,
     /// memory, file, load, query time, hits); writes the table into docs/BENCHMARKS.md and
@@ -153,6 +176,21 @@ fn main() -> Result<()> {
             synth::write_dataset(&out, SynthConfig { seed, map_size, ..SynthConfig::default() }, eyes, true)
         }
         Task::Eval { seed, map_size, negatives: Some(n), .. } => negatives::run(&project_root(), seed, n, map_size),
+        Task::Eval { seed, map_size, incremental: Some(n), map_file, timing_eyes, .. } => incremental::incremental(
+            &project_root(),
+            seed,
+            map_size,
+            map_file.as_deref(),
+            n,
+            timing_eyes.unwrap_or(100),
+        ),
+        Task::Eval { seed, map_size, track: Some(n), map_file, timing_eyes, .. } => {
+            incremental::track(&project_root(), seed, map_size, map_file.as_deref(), n, timing_eyes.unwrap_or(100))
+        }
+        Task::Eval { seed, map_size, baseline: Some(_), eyes, timing_eyes, .. } => {
+            ngc::run(&project_root(), seed, map_size, eyes.unwrap_or(300), timing_eyes.unwrap_or(30))
+        }
+        Task::Eval { map_file: Some(_), .. } => bail!("--map-file goes with --incremental or --track"),
         Task::Eval { seed, map_size, diagnose: Some(n), variation, .. } => eval::diagnose(
             &eval::EvalOptions { seed, eyes: 0, map_size, side_eyes: 0, timing_eyes: 0, gate: None, variation },
             n,
@@ -167,6 +205,7 @@ fn main() -> Result<()> {
             diagnose: None,
             negatives: None,
             variation,
+            ..
         } => {
             let opts = if quick {
                 eval::EvalOptions {
@@ -183,7 +222,15 @@ fn main() -> Result<()> {
                     variation: waferloc_synth::VariationConfig::full(),
                 }
             } else {
-                eval::EvalOptions { seed, eyes, map_size, side_eyes, timing_eyes, gate: None, variation }
+                eval::EvalOptions {
+                    seed,
+                    eyes: eyes.unwrap_or(10_000),
+                    map_size,
+                    side_eyes,
+                    timing_eyes: timing_eyes.unwrap_or(500),
+                    gate: None,
+                    variation,
+                }
             };
             eval::run(&project_root(), &opts)
         }

@@ -106,6 +106,13 @@ impl IndexConfig {
         (hi > lo).then_some([lo, hi])
     }
 
+    /// This index with plain (u, v) bins instead, about as many per orientation key as the
+    /// rehashed (ρ, θ) key space has: the comparison of BRIEF §2.3 at the same table size.
+    pub fn plain_counterpart(&self) -> Self {
+        let side = ((self.bins_a as f64 * self.bins_b as f64).sqrt().round() as u32).max(1);
+        Self { binning: Binning::Plain, bins_a: side, bins_b: side, ..self.clone() }
+    }
+
     /// The key space.
     pub fn key_space(&self) -> KeySpace {
         KeySpace {

@@ -179,13 +179,15 @@ impl Wafer {
 
     /// The truth and pose of eye-point `index`, without rendering it.
     pub fn eye_truth(&self, index: u64) -> EyeTruth {
-        self.draw_eye(index).0
+        self.draw_eye(index, None).0
     }
 
-    fn draw_eye(&self, index: u64) -> (EyeTruth, Pose) {
+    /// The truth and pose of eye-point `index`; with `at`, on the map at that pose instead of
+    /// the drawn one (the image variation stays eye-point `index`'s).
+    fn draw_eye(&self, index: u64, at: Option<&Pose>) -> (EyeTruth, Pose) {
         let cfg = &self.config;
         let mut rng = ChaCha8Rng::seed_from_u64(sub_seed(cfg.seed, &[100, index]));
-        let present = rng.random::<f64>() >= cfg.negative_fraction;
+        let present = rng.random::<f64>() >= cfg.negative_fraction || at.is_some();
         let mut variation = variation::draw_geometry(&cfg.variation, &mut rng, cfg.optics.substrate);
         let (ew, eh) = cfg.eye_size;
         let (mw, mh) = (cfg.map_size.0 as f64, cfg.map_size.1 as f64);
@@ -196,7 +198,14 @@ impl Wafer {
         if !cfg.variation.has(VariationKind::Rotation) && !cfg.variation.has(VariationKind::Scale) {
             variation.angle_deg = 0.0;
         }
-        let pose = Pose::centred([cx, cy], variation.angle_deg, variation.scale, ew, eh);
+        let pose = match at {
+            Some(pose) => {
+                variation.angle_deg = pose.b.atan2(pose.a).to_degrees().rem_euclid(360.0);
+                variation.scale = pose.scale();
+                *pose
+            }
+            None => Pose::centred([cx, cy], variation.angle_deg, variation.scale, ew, eh),
+        };
         let layout = if present { &self.layout } else { &self.elsewhere };
         let (class, unlocatable_fraction) = classify(layout, &pose, cfg.eye_size);
         let id = format!("{index:06}");
@@ -214,7 +223,18 @@ impl Wafer {
 
     /// Renders eye-point `index` with its variation.
     pub fn eye_point(&self, index: u64) -> EyePoint {
-        let (mut truth, pose) = self.draw_eye(index);
+        self.render_eye(index, None)
+    }
+
+    /// Eye-point `index`'s process and image variation, seen on the map at `pose` (eye px → map
+    /// px): the stage-path scans of `cargo xtask eval --track`, where the pose follows the scan.
+    /// The pose's footprint should lie inside the map; what falls outside renders as substrate.
+    pub fn eye_point_at(&self, index: u64, pose: &Pose) -> EyePoint {
+        self.render_eye(index, Some(pose))
+    }
+
+    fn render_eye(&self, index: u64, at: Option<&Pose>) -> EyePoint {
+        let (mut truth, pose) = self.draw_eye(index, at);
         let cfg = &self.config;
         let layout = if truth.present { &self.layout } else { &self.elsewhere };
         let rects = layout.rects_in(&pose.footprint(cfg.eye_size.0, cfg.eye_size.1).grown(8.0));
@@ -330,5 +350,25 @@ mod tests {
                 assert!(fp.x0 >= -0.5 && fp.y0 >= -0.5 && fp.x1 <= 1023.5 && fp.y1 <= 1023.5, "{fp:?}");
             }
         }
+    }
+
+    #[test]
+    fn an_eye_point_at_its_own_pose_is_that_eye_point() {
+        let w = Wafer::new(small());
+        // Eye-point 3's own pose and variation: placing it there reproduces it exactly.
+        let own = (0..20).map(|i| w.eye_point(i)).find(|e| e.truth.present).expect("an on-map eye-point");
+        let index: u64 = own.truth.id.parse().expect("numeric id");
+        let tr = own.truth.transform.expect("on the map");
+        let pose = Pose { a: tr[0], b: tr[1], tx: tr[2], ty: tr[3] };
+        let again = w.eye_point_at(index, &pose);
+        assert_eq!(again.pixels, own.pixels);
+        assert_eq!(again.truth, own.truth);
+        // Elsewhere: on the map at the pose given, whatever the stream drew.
+        let moved = Pose::centred([500.0, 400.0], 30.0, 1.1, 256, 256);
+        let e = w.eye_point_at(index, &moved);
+        assert!(e.truth.present);
+        assert_eq!(e.truth.transform, Some(moved.to_array()));
+        assert!((e.truth.variation.angle_deg - 30.0).abs() < 1e-9 && (e.truth.variation.scale - 1.1).abs() < 1e-9);
+        assert_ne!(e.pixels, own.pixels);
     }
 }
