@@ -208,7 +208,8 @@ pub fn incremental(
     }
     bar.finish_and_clear();
 
-    let body = incremental_table(&rows, &modes, &mut ms, seed, map_size, &map, timed.len());
+    let file_arg = map_file.map(|p| format!(" --map-file {}", p.display())).unwrap_or_default();
+    let body = incremental_table(&file_arg, &rows, &modes, &mut ms, seed, map_size, &map, timed.len());
     println!("{body}");
     report::replace_section(
         &root.join("docs/BENCHMARKS.md"),
@@ -217,7 +218,9 @@ pub fn incremental(
     )
 }
 
+#[allow(clippy::too_many_arguments)]
 fn incremental_table(
+    map_file: &str,
     rows: &[(EyeTruth, Vec<Cell>)],
     modes: &[Mode],
     ms: &mut [Vec<f64>],
@@ -228,7 +231,7 @@ fn incremental_table(
 ) -> String {
     let tiles = (map_size.0 as f64 / FIELD_PX) * (map_size.1 as f64 / FIELD_PX);
     let mut s = format!(
-        "`cargo xtask eval --incremental --seed {seed} --map-size {},{} --eyes {} --timing-eyes {timed}` ({}): \
+        "`cargo xtask eval --incremental {} --seed {seed} --map-size {},{} --timing-eyes {timed}{map_file}` ({}): \
          {} × {} map ({tiles:.0} eye-point fields, {} features, {} index entries), {} on-map eye-points of the \
          standard stream with the full variation mix, default settings. A region of n × n fields (a field is \
          256 map px) holds the true centre at a random place; the last row's regions lie at least one field \
@@ -236,9 +239,9 @@ fn incremental_table(
          votes read; times are medians over the first {timed} eye-points, timed one by one on one thread.\n\n\
          | prior region | share of the map | hit (of locatable) | false alarms | miss | entries visited, median | vs absolute | time median ms | vs absolute |\n\
          |---|---|---|---|---|---|---|---|---|\n",
+        rows.len(),
         map_size.0,
         map_size.1,
-        rows.len(),
         report::today(),
         map_size.0,
         map_size.1,
@@ -406,8 +409,9 @@ pub fn track(
     let abs_med = quantile(&mut abs_ms.clone(), 0.5);
     let abs_p95 = quantile(&mut abs_ms, 0.95);
     let first = scan.first().map(|s| s.index).unwrap_or(0);
+    let file_arg = map_file.map(|p| format!(" --map-file {}", p.display())).unwrap_or_default();
     let body = format!(
-        "`cargo xtask eval --track {n} --seed {seed} --map-size {},{} --timing-eyes {timing_eyes}` ({}): a serpentine scan \
+        "`cargo xtask eval --track {n} --seed {seed} --map-size {},{} --timing-eyes {timing_eyes}{file_arg}` ({}): a serpentine scan \
          of {} abutting fields (eye-points {first}.. of the stream, full variation mix, one wafer rotation and scale \
          for the whole scan), the stage landing off each commanded place by a random walk of 0.5 px per move plus \
          4 px of independent error (σ per axis). Each answer found seeds the next eye-point's region (one field \
