@@ -482,7 +482,8 @@ impl HashIndex {
                 continue;
             }
             let qp = [q.x as f64, q.y as f64];
-            if (qp[0] - mid[0]).hypot(qp[1] - mid[1]) > reach * 1.02 {
+            let (dx, dy) = (qp[0] - mid[0], qp[1] - mid[1]);
+            if dx * dx + dy * dy > (reach * 1.02).powi(2) {
                 continue;
             }
             let w = frame.coords(qp);
@@ -507,7 +508,7 @@ impl HashIndex {
             // One vote per eye point per basis, however many of its bins the basis fills.
             let mine = &mut ids[start..];
             stats.entries += mine.len() as u64;
-            mine.sort_unstable();
+            radsort::sort(mine);
             let mut last = u32::MAX;
             let mut w = start;
             for i in start..ids.len() {
@@ -519,7 +520,7 @@ impl HashIndex {
             }
             ids.truncate(w);
         }
-        ids.sort_unstable();
+        radsort::sort(&mut ids);
         let mut best: Vec<Vote> = Vec::new();
         let mut i = 0;
         while i < ids.len() {

@@ -151,7 +151,8 @@ impl KeySpace {
     /// neighbourhood.
     pub fn bin(&self, w: [f64; 2], phi: f64) -> Option<u32> {
         let (du, dv) = (w[0] - 0.5, w[1]);
-        let s = du.hypot(dv);
+        // Not `hypot`: its overflow guard is not needed at these magnitudes, and it is slow.
+        let s = (du * du + dv * dv).sqrt();
         if s > self.radius {
             return None;
         }
@@ -179,7 +180,7 @@ impl KeySpace {
     /// and the orientation window `phi ± dphi` meet. Returns the number of bins visited.
     pub fn for_each_bin_near(&self, w: [f64; 2], r: f64, phi: f64, dphi: f64, mut f: impl FnMut(u32)) -> usize {
         let (du, dv) = (w[0] - 0.5, w[1]);
-        let s = du.hypot(dv);
+        let s = (du * du + dv * dv).sqrt();
         if s - r > self.radius {
             return 0;
         }

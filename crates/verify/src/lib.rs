@@ -96,7 +96,8 @@ impl EyeFeatures {
     pub fn nearest(&self, q: [f64; 2]) -> Option<(usize, f64)> {
         let v = self.tri.nearest_neighbor(Point2::new(q[0], q[1]))?;
         let d = v.data();
-        Some((d.id as usize, (d.p.x - q[0]).hypot(d.p.y - q[1])))
+        let (dx, dy) = (d.p.x - q[0], d.p.y - q[1]);
+        Some((d.id as usize, (dx * dx + dy * dy).sqrt()))
     }
 
     /// Features per px² of the field.

@@ -462,7 +462,7 @@ impl<'m> Localizer<'m> {
         for (i, p) in pts.iter().enumerate() {
             for q in &pts[i + 1..] {
                 let d = [q[0] - p[0], q[1] - p[1]];
-                let n = d[0].hypot(d[1]);
+                let n = (d[0] * d[0] + d[1] * d[1]).sqrt();
                 if n < 4.0 || n > reach {
                     continue;
                 }
@@ -613,5 +613,6 @@ fn eye_center(field: (u32, u32)) -> [f64; 2] {
 }
 
 fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
-    (a[0] - b[0]).hypot(a[1] - b[1])
+    let (dx, dy) = (a[0] - b[0], a[1] - b[1]);
+    (dx * dx + dy * dy).sqrt()
 }
