@@ -30,6 +30,15 @@ pub struct EvalOptions {
     pub gate: Option<Gate>,
     /// The eye-points' variation.
     pub variation: VariationConfig,
+    /// Candidates screened per vote before verification (0: none; [`LocalizerConfig`]).
+    pub screen: usize,
+}
+
+impl EvalOptions {
+    /// The localizer's configuration: the defaults, with the screening asked for.
+    pub fn localizer_config(&self) -> LocalizerConfig {
+        LocalizerConfig { screened_candidates: self.screen, ..LocalizerConfig::default() }
+    }
 }
 
 /// Bounds the quick run must meet in CI.
@@ -58,8 +67,18 @@ fn angle_error_deg(a: f64, b: f64) -> f64 {
 
 /// Where the truth puts the centre of an on-map eye-point of `eye_size`, map px.
 pub(crate) fn truth_centre(truth: &EyeTruth, eye_size: (u32, u32)) -> Option<[f64; 2]> {
-    let c = [(eye_size.0 as f64 - 1.0) / 2.0, (eye_size.1 as f64 - 1.0) / 2.0];
+    let c = eye_centre(eye_size);
     truth.transform.map(|t| [t[0] * c[0] - t[1] * c[1] + t[2], t[1] * c[0] + t[0] * c[1] + t[3]])
+}
+
+/// Distance between two points, px.
+fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+    (a[0] - b[0]).hypot(a[1] - b[1])
+}
+
+/// The centre of an eye-point of `eye_size`, eye px (BRIEF §3).
+fn eye_centre(eye_size: (u32, u32)) -> [f64; 2] {
+    [(eye_size.0 as f64 - 1.0) / 2.0, (eye_size.1 as f64 - 1.0) / 2.0]
 }
 
 /// Scores an answer against the truth: a hit is within 2 px, 1° and 1 % of it.
@@ -75,7 +94,7 @@ pub(crate) fn score_pose(
 ) -> (Outcome, Option<f64>) {
     match (found, truth.transform, truth_centre(truth, eye_size)) {
         (Some((center, angle_deg, scale)), Some(t), Some(truth_center)) => {
-            let err = (center[0] - truth_center[0]).hypot(center[1] - truth_center[1]);
+            let err = dist(center, truth_center);
             let ta = t[1].atan2(t[0]).to_degrees();
             let da = angle_error_deg(angle_deg, ta);
             let ts = t[0].hypot(t[1]);
@@ -225,7 +244,7 @@ pub fn run(root: &Path, opts: &EvalOptions) -> Result<()> {
         mem.total() as f64 / features.max(1) as f64,
         build_s
     );
-    let config = LocalizerConfig::default();
+    let config = opts.localizer_config();
     let k0 = config.max_bases;
     let localizer = Localizer::new(&map, config.clone())?;
     let t = Instant::now();
@@ -261,8 +280,8 @@ pub fn run(root: &Path, opts: &EvalOptions) -> Result<()> {
 
     let mut md = String::new();
     md.push_str(&format!(
-        "# waferloc evaluation\n\nCommand: `cargo xtask eval --seed {} --eyes {}` ({}). Map {} × {} px, {} eye-points (full variation mix, {:.0} % off the map), default {} bases.\n\n",
-        opts.seed, opts.eyes, report::today(), opts.map_size.0, opts.map_size.1, opts.eyes, 100.0 * synth.negative_fraction, k0
+        "# waferloc evaluation\n\nCommand: `cargo xtask eval --seed {} --eyes {}{}` ({}). Map {} × {} px, {} eye-points (full variation mix, {:.0} % off the map), default {} bases.\n\n",
+        opts.seed, opts.eyes, if opts.screen > 0 { format!(" --screen {}", opts.screen) } else { String::new() }, report::today(), opts.map_size.0, opts.map_size.1, opts.eyes, 100.0 * synth.negative_fraction, k0
     ));
     md.push_str(&format!(
         "Map: {features} features, {} bases, {} entries, {} bins; index {:.1} MiB = {:.0} B per map feature (entries {:.1} MiB, bases {:.1} MiB, points {:.1} MiB, bins {:.1} MiB); built in {:.1} s. Main pass {:.1} s on {} threads.\n\n",
@@ -311,7 +330,7 @@ pub fn run(root: &Path, opts: &EvalOptions) -> Result<()> {
         records.iter().map(|r| r.trace.verifications as f64).sum::<f64>() / n,
     ));
     md.push_str(&class_table(&records, k0 - 1));
-    md.push_str(&miss_reasons(&records, k0 - 1));
+    md.push_str(&miss_reasons(&records, k0 - 1, wafer.config().eye_size));
     md.push_str(&predicted_vs_observed(&records, k0 - 1));
 
     let mut summary = serde_json::json!({
@@ -415,16 +434,17 @@ fn class_table(records: &[Record], k: usize) -> String {
     s
 }
 
-/// Why locatable eye-points were missed: the answer they got.
-fn miss_reasons(records: &[Record], k: usize) -> String {
-    let mut by: BTreeMap<String, usize> = BTreeMap::new();
+/// Why locatable eye-points were missed: the answer they got, and how many of them had the
+/// truth as their best candidate (what a sharper test, rather than better features, would win).
+fn miss_reasons(records: &[Record], k: usize, eye_size: (u32, u32)) -> String {
+    let mut by: BTreeMap<String, [usize; 2]> = BTreeMap::new();
     for r in records.iter().filter(|r| r.truth.locatable() && r.outcomes[k].0 == Outcome::Miss) {
-        let key = match &r.trace.answers[k] {
-            Localization::Ambiguous { .. } => "ambiguous".to_string(),
+        let (key, best) = match &r.trace.answers[k] {
+            Localization::Ambiguous { candidates } => ("ambiguous".to_string(), candidates.first().copied()),
             Localization::NotFound(waferloc::NotFoundReason::NotVerified {
                 best_inliers,
                 best_false_alarm_log10,
-                ..
+                best_transform,
             }) => {
                 let band = match best_inliers {
                     0 => "no candidate verified".to_string(),
@@ -435,22 +455,30 @@ fn miss_reasons(records: &[Record], k: usize) -> String {
                         if *best_false_alarm_log10 > -10.0 { "> −10" } else { "≤ −10" }
                     ),
                 };
-                format!("not found: not verified ({band})")
+                (format!("not found: not verified ({band})"), *best_transform)
             }
             Localization::NotFound(reason) => {
                 let s = serde_json::to_value(reason)
                     .ok()
                     .and_then(|v| v.get("reason").and_then(|x| x.as_str()).map(String::from));
-                format!("not found: {}", s.unwrap_or_default())
+                (format!("not found: {}", s.unwrap_or_default()), None)
             }
-            Localization::Found(_) => "found".to_string(),
+            Localization::Found(_) => ("found".to_string(), None),
         };
-        *by.entry(key).or_default() += 1;
+        let at_truth = best.is_some_and(|t| {
+            let pose = waferloc::Similarity::from_array(t);
+            let found = (pose.apply(eye_centre(eye_size)), pose.angle_deg(), pose.scale());
+            score_pose(&r.truth, Some(found), eye_size).0 == Outcome::Hit
+        });
+        let e = by.entry(key).or_default();
+        e[0] += 1;
+        e[1] += at_truth as usize;
     }
-    let mut s =
-        String::from("## Why locatable eye-points were missed (default bases)\n\n| answer | eye-points |\n|---|---|\n");
-    for (k, n) in by {
-        s.push_str(&format!("| {k} | {n} |\n"));
+    let mut s = String::from(
+        "## Why locatable eye-points were missed (default bases)\n\n| answer | eye-points | best candidate at the truth |\n|---|---|---|\n",
+    );
+    for (k, [n, t]) in by {
+        s.push_str(&format!("| {k} | {n} | {t} |\n"));
     }
     s.push('\n');
     s
@@ -504,7 +532,7 @@ fn side_studies(
     opts: &EvalOptions,
 ) -> Result<(String, serde_json::Value)> {
     let n = opts.side_eyes;
-    let k = LocalizerConfig::default().max_bases - 1;
+    let k = opts.localizer_config().max_bases - 1;
     let mut md = String::new();
     let mut json = serde_json::Map::new();
     // Rehashed vs plain: same bin count, same eye-points.
@@ -513,7 +541,7 @@ fn side_studies(
         WaferMap::from_features(map.width(), map.height(), map.pixel_size_um(), &plain_cfg, map.features().to_vec())?;
     md.push_str(&format!("## Rehashed vs plain bins ({n} eye-points, {} bases)\n\n| binning | bins | hit | false alarm | miss | bins visited per eye | entries visited per eye |\n|---|---|---|---|---|---|---|\n", k + 1));
     for (name, m) in [("rehashed (ρ, θ)", map), ("plain (u, v)", &plain)] {
-        let loc = Localizer::new(m, LocalizerConfig::default())?;
+        let loc = Localizer::new(m, opts.localizer_config())?;
         let recs = run_pass(wafer, &loc, n, name)?;
         let t = tally(&recs, k);
         let bins: u64 = recs.iter().map(|r| r.trace.stats.bins).sum();
@@ -530,7 +558,7 @@ fn side_studies(
         json.insert(name.to_string(), serde_json::to_value(&t)?);
     }
     md.push_str(&format!("\n## Each variation alone ({n} eye-points each, {} bases)\n\n| variation | hit | false alarm | miss |\n|---|---|---|---|\n", k + 1));
-    let loc = Localizer::new(map, LocalizerConfig::default())?;
+    let loc = Localizer::new(map, opts.localizer_config())?;
     let mut settings = vec![("none".to_string(), VariationConfig::clean())];
     settings.extend(VariationKind::ALL.iter().map(|v| (v.name().to_string(), VariationConfig::only(*v))));
     for (name, v) in settings {
@@ -645,11 +673,15 @@ fn gallery(wafer: &Wafer, records: &[Record], k: usize) -> image::RgbImage {
     img
 }
 
-/// `cargo xtask eval --diagnose N`: where localization fails, basis by basis, on the first N
-/// locatable eye-points: is the basis true (both corners on map corners), is its map basis among
-/// the candidates, and with how many votes against the best.
+/// Where localization fails, link by link, on `n` locatable eye-points (from the first `2n`):
+/// whether the true pose verifies at all (the detector's share), and for those that it does but
+/// that were missed, where the chain broke — no true basis chosen, the true basis got no vote,
+/// it got votes but not enough to be a candidate, or it was a candidate and verification or the
+/// decision lost it. A basis is true when both its corners lie within 1.5 px of map corners
+/// under the true pose. Prints the tables; writes nothing.
 pub fn diagnose(opts: &EvalOptions, n: u64) -> Result<()> {
-    use waferloc::VoteStats;
+    use waferloc::{Similarity, VoteConfig, VoteStats};
+    use waferloc_verify::{verify, EyeFeatures, MapPoints};
     let wafer = Wafer::new(SynthConfig {
         seed: opts.seed,
         map_size: opts.map_size,
@@ -657,118 +689,140 @@ pub fn diagnose(opts: &EvalOptions, n: u64) -> Result<()> {
         ..SynthConfig::default()
     });
     let (map, _) = build_map(&wafer, &MapConfig::default())?;
-    let cfg = LocalizerConfig::default();
+    let cfg = opts.localizer_config();
+    let localizer = Localizer::new(&map, cfg.clone())?;
     let index = map.index();
-    let stats = (0..n * 2)
+    let wide = VoteConfig { max_candidates: usize::MAX, min_votes: 1, ..cfg.vote.clone() };
+    let rows: Vec<Diagnosis> = (0..n * 2)
         .into_par_iter()
         .filter_map(|i| {
             let eye = wafer.eye_point(i);
             if !eye.truth.locatable() {
                 return None;
             }
-            let t = eye.truth.transform?;
+            let truth = Similarity::from_array(eye.truth.transform?);
+            let field = (eye.width, eye.height);
             let img = GrayImage::from_u8(eye.width, eye.height, &eye.pixels).ok()?;
+            let outcome = score(&eye.truth, &localizer.localize(&img).ok()?, field).0;
             let corners = waferloc::detect_corners(&img, &cfg.detector).ok()?;
-            let bases = waferloc_hash::select_bases(index, &corners, (eye.width, eye.height), cfg.max_bases, &cfg.vote);
-            let to_map = |c: &waferloc::Corner| {
-                let (x, y) = (c.x as f64, c.y as f64);
-                [t[0] * x - t[1] * y + t[2], t[1] * x + t[0] * y + t[3]]
+            let (map_pts, map_dirs) = map.points_near(&truth, field);
+            let near_corner = |p: [f64; 2]| map_pts.iter().any(|&m| dist(p, m) <= 1.5);
+            let to_map = |c: &waferloc::Corner| truth.apply([c.x as f64, c.y as f64]);
+            let on_map = corners.iter().filter(|c| near_corner(to_map(c))).count();
+            // The true pose, verified as if a basis had proposed it exactly.
+            let pts: Vec<[f64; 2]> = corners.iter().map(|c| [c.x as f64, c.y as f64]).collect();
+            let eye_features =
+                EyeFeatures::new(pts, field).ok()?.with_directions(corners.iter().map(|c| c.bisector as f64).collect());
+            let side = MapPoints { points: &map_pts, directions: &map_dirs };
+            let truth_inliers = verify(&eye_features, side, &truth, &cfg.verify, 1).map_or(0, |h| h.inliers.len());
+            let bases = waferloc_hash::select_bases(index, &corners, field, cfg.max_bases, &cfg.vote);
+            let mut d = Diagnosis {
+                outcome,
+                corners: corners.len(),
+                on_map,
+                truth_inliers,
+                bases: bases.len(),
+                true_bases: 0,
+                voted: 0,
+                candidates: 0,
+                true_votes: Vec::new(),
             };
-            let on_map =
-                |p: [f64; 2]| map.features().iter().any(|m| (m.x as f64 - p[0]).hypot(m.y as f64 - p[1]) <= 1.5);
-            let repeated = corners.iter().filter(|c| on_map(to_map(c))).count();
-            let mut order: Vec<usize> = (0..corners.len()).collect();
-            order.sort_by(|&a, &b| corners[b].strength.total_cmp(&corners[a].strength));
-            for (rank, &k) in order.iter().enumerate() {
-                let c = &corners[k];
-                let iso = corners
-                    .iter()
-                    .filter(|o| !std::ptr::eq(*o, c))
-                    .map(|o| (o.x - c.x).hypot(o.y - c.y))
-                    .fold(f32::MAX, f32::min);
-                eprintln!(
-                    "corner rank {} iso {:.1} bis {} rep {} ob {:.2} blur {:.2} g {:.2}",
-                    rank,
-                    iso,
-                    c.bisector.is_finite() as u8,
-                    on_map(to_map(c)) as u8,
-                    eye.truth.variation.obliterated_fraction,
-                    eye.truth.variation.blur_sigma_px,
-                    eye.truth.variation.gamma
-                );
-            }
-            let mut s = [0usize; 6]; // bases, true bases, candidate found, rank 0, eye corners, repeated
-            s[4] = corners.len();
-            s[5] = repeated;
             for &(e1, e2) in &bases {
-                s[0] += 1;
                 let (p1, p2) = (to_map(&corners[e1]), to_map(&corners[e2]));
-                if !(on_map(p1) && on_map(p2)) {
+                if !(near_corner(p1) && near_corner(p2)) {
                     continue;
                 }
-                s[1] += 1;
-                {
-                    let near = |p: [f64; 2]| {
-                        map.features().iter().min_by(|a, b| {
-                            (a.x as f64 - p[0])
-                                .hypot(a.y as f64 - p[1])
-                                .total_cmp(&(b.x as f64 - p[0]).hypot(b.y as f64 - p[1]))
-                        })
-                    };
-                    if let (Some(m1), Some(m2)) = (near(p1), near(p2)) {
-                        use waferloc_hash::key::{corner_class, orientation_key, wrap_quarter};
-                        let be = ((corners[e2].y - corners[e1].y) as f64).atan2((corners[e2].x - corners[e1].x) as f64);
-                        let bm = ((m2.y - m1.y) as f64).atan2((m2.x - m1.x) as f64);
-                        let fe = orientation_key(corners[e1].orientation as f64, corners[e2].orientation as f64, be);
-                        let fm = orientation_key(m1.orientation as f64, m2.orientation as f64, bm);
-                        let ce = corner_class(corners[e1].bisector as f64, be, fe);
-                        let cm = corner_class(m1.bisector as f64, bm, fm);
-                        let lm = ((m2.y - m1.y) as f64).hypot((m2.x - m1.x) as f64);
-                        eprintln!(
-                            "phi err {:.2} deg, class {ce} vs {cm}, map len {lm:.1}, phi_map {:.1}",
-                            wrap_quarter(fe - fm).to_degrees(),
-                            fm.to_degrees()
-                        );
-                    }
-                }
+                d.true_bases += 1;
+                let (mut voted, mut candidate) = (false, false);
                 for order in [(e1, e2), (e2, e1)] {
                     let mut votes = Vec::new();
-                    let mut st = VoteStats::default();
-                    let wide = waferloc::VoteConfig { max_candidates: 1000, min_votes: 1, ..cfg.vote.clone() };
-                    index.vote(&corners, order, None, &wide, &mut st, &mut votes);
+                    index.vote(&corners, order, None, &wide, &mut VoteStats::default(), &mut votes);
                     let (q1, q2) = (to_map(&corners[order.0]), to_map(&corners[order.1]));
-                    let hit = votes.iter().position(|v| {
-                        index.basis_points(v.basis).is_some_and(|(a, b)| {
-                            let d = |u: [f64; 2], w: [f64; 2]| (u[0] - w[0]).hypot(u[1] - w[1]);
-                            (d(a, q1) <= 1.5 && d(b, q2) <= 1.5) || (d(a, q2) <= 1.5 && d(b, q1) <= 1.5)
-                        })
+                    let rank = votes.iter().position(|v| {
+                        index.basis_points(v.basis).is_some_and(|(a, b)| dist(a, q1) <= 1.5 && dist(b, q2) <= 1.5)
                     });
-                    if let Some(r) = hit {
-                        s[2] += 1;
-                        if r < cfg.vote.max_candidates && votes[r].votes >= cfg.vote.min_votes {
-                            s[3] += 1;
-                        }
-                        eprintln!("eye {} basis rank {r} votes {} best {}", i, votes[r].votes, votes[0].votes);
+                    if let Some(r) = rank {
+                        voted = true;
+                        d.true_votes.push((votes[r].votes, votes[0].votes));
+                        candidate |= r < cfg.vote.max_candidates
+                            && votes[r].votes >= cfg.vote.min_votes
+                            && 2 * votes[r].votes >= votes[0].votes;
                     }
                 }
+                d.voted += voted as usize;
+                d.candidates += candidate as usize;
             }
-            Some(s)
+            Some(d)
         })
-        .collect::<Vec<_>>();
-    let sum = |k: usize| stats.iter().map(|s| s[k]).sum::<usize>();
-    println!(
-        "{} locatable eye-points: {} eye corners, {} on map corners ({:.1} %); {} bases, {} true ({:.1} %); true basis among votes (either order) {}, within the top {} with ≥ {} votes {}",
-        stats.len(),
-        sum(4),
-        sum(5),
-        100.0 * sum(5) as f64 / sum(4).max(1) as f64,
-        sum(0),
-        sum(1),
-        100.0 * sum(1) as f64 / sum(0).max(1) as f64,
-        sum(2),
-        cfg.vote.max_candidates,
-        cfg.vote.min_votes,
-        sum(3)
-    );
+        .collect::<Vec<_>>()
+        .into_iter()
+        .take(n as usize)
+        .collect();
+    print!("{}", diagnosis_report(&rows, &cfg));
     Ok(())
+}
+
+/// One eye-point's way through localization (see [`diagnose`]).
+struct Diagnosis {
+    outcome: Outcome,
+    corners: usize,
+    /// Corners within 1.5 px of a map corner under the true pose.
+    on_map: usize,
+    /// Inliers when the true pose is verified (0: it does not verify).
+    truth_inliers: usize,
+    bases: usize,
+    true_bases: usize,
+    /// True bases whose map basis got any vote, in either order.
+    voted: usize,
+    /// True bases that became candidates (as localization prunes them), in either order.
+    candidates: usize,
+    /// (votes of the true map basis, votes of the best), per order where it got any.
+    true_votes: Vec<(u32, u32)>,
+}
+
+fn diagnosis_report(rows: &[Diagnosis], cfg: &LocalizerConfig) -> String {
+    let sum = |f: &dyn Fn(&Diagnosis) -> usize| rows.iter().map(f).sum::<usize>();
+    let pct = |a: usize, b: usize| 100.0 * a as f64 / b.max(1) as f64;
+    let (corners, on_map) = (sum(&|d| d.corners), sum(&|d| d.on_map));
+    let (bases, true_bases) = (sum(&|d| d.bases), sum(&|d| d.true_bases));
+    let (voted, candidates) = (sum(&|d| d.voted), sum(&|d| d.candidates));
+    let mut s = format!(
+        "{} locatable eye-points: {corners} corners, {on_map} on map corners ({:.1} %); {bases} bases, {true_bases} true ({:.1} %), of which {voted} got votes and {candidates} became candidates\n\n",
+        rows.len(),
+        pct(on_map, corners),
+        pct(true_bases, bases),
+    );
+    let mut votes: Vec<(u32, u32)> = rows.iter().flat_map(|d| d.true_votes.iter().copied()).collect();
+    if !votes.is_empty() {
+        votes.sort_unstable();
+        let mine = votes[votes.len() / 2].0;
+        let mut best: Vec<u32> = votes.iter().map(|v| v.1).collect();
+        best.sort_unstable();
+        s.push_str(&format!(
+            "Votes of the true map basis where it got any: median {mine} (best basis of the same vote: median {}).\n\n",
+            best[best.len() / 2]
+        ));
+    }
+    let floor = 2 * cfg.verify.min_inliers;
+    let mut by: BTreeMap<&str, usize> = BTreeMap::new();
+    for d in rows {
+        let link = match d.outcome {
+            Outcome::Hit => "0. hit",
+            Outcome::FalseAlarm => "0. false alarm",
+            _ if d.truth_inliers == 0 => "1. missed: the true pose does not verify (the detector's share)",
+            _ if d.truth_inliers < floor => "2. missed: the true pose verifies weakly",
+            _ if d.true_bases == 0 => "3. missed: no true basis chosen",
+            _ if d.voted == 0 => "4. missed: true bases, but their map bases got no vote",
+            _ if d.candidates == 0 => "5. missed: votes, but too few to be a candidate",
+            _ => "6. missed: a candidate, lost in verification or decision",
+        };
+        *by.entry(link).or_default() += 1;
+    }
+    s.push_str(&format!(
+        "Where the chain broke (a true pose verifying with ≥ {floor} inliers counts as verifying):\n\n| outcome | eye-points |\n|---|---|\n"
+    ));
+    for (link, n) in by {
+        s.push_str(&format!("| {link} | {n} |\n"));
+    }
+    s
 }

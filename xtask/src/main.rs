@@ -64,7 +64,7 @@ enum Task {
         #[arg(long, default_value = "4096,4096", value_parser = parse_size)]
         map_size: (u32, u32),
         /// Eye-points of each side study (plain bins, each variation alone); 0 skips them.
-        #[arg(long, default_value_t = 1000)]
+        #[arg(long, default_value_t = 750)]
         side_eyes: u64,
         /// Eye-points timed one by one on one thread (default 500; with --baseline ngc, 30 per case;
         /// with --incremental, 100; with --track, 100 timed absolutely beside the scan).
@@ -96,6 +96,10 @@ enum Task {
         /// eye-points: `ngc` (zero-mean normalized grey correlation by FFT, translation only).
         #[arg(long, value_parser = ["ngc"])]
         baseline: Option<String>,
+        /// Screen this many candidates per vote by projection and verify the best few (the
+        /// localizer's `screened_candidates`; 0, the default, verifies in vote order).
+        #[arg(long, default_value_t = 0)]
+        screen: usize,
         /// With --incremental or --track: read the map from this file (built from the same seed
         /// and --map-size), or build it and write it there when the file does not exist yet.
         #[arg(long)]
@@ -191,8 +195,8 @@ fn main() -> Result<()> {
             ngc::run(&project_root(), seed, map_size, eyes.unwrap_or(300), timing_eyes.unwrap_or(30))
         }
         Task::Eval { map_file: Some(_), .. } => bail!("--map-file goes with --incremental or --track"),
-        Task::Eval { seed, map_size, diagnose: Some(n), variation, .. } => eval::diagnose(
-            &eval::EvalOptions { seed, eyes: 0, map_size, side_eyes: 0, timing_eyes: 0, gate: None, variation },
+        Task::Eval { seed, map_size, diagnose: Some(n), variation, screen, .. } => eval::diagnose(
+            &eval::EvalOptions { seed, eyes: 0, map_size, side_eyes: 0, timing_eyes: 0, gate: None, variation, screen },
             n,
         ),
         Task::Eval {
@@ -205,6 +209,7 @@ fn main() -> Result<()> {
             diagnose: None,
             negatives: None,
             variation,
+            screen,
             ..
         } => {
             let opts = if quick {
@@ -220,6 +225,7 @@ fn main() -> Result<()> {
                         max_miss_rate: GATE_MAX_MISS,
                     }),
                     variation: waferloc_synth::VariationConfig::full(),
+                    screen,
                 }
             } else {
                 eval::EvalOptions {
@@ -230,6 +236,7 @@ fn main() -> Result<()> {
                     timing_eyes: timing_eyes.unwrap_or(500),
                     gate: None,
                     variation,
+                    screen,
                 }
             };
             eval::run(&project_root(), &opts)

@@ -46,11 +46,19 @@ struct SearchArgs {
     /// Expected scale, map px per eye px: `S±D` (or `S+-D`), e.g. `1±0.05`.
     #[arg(long, value_parser = parse_window)]
     scale: Option<Window>,
+    /// Screen this many candidates per vote by projection and verify the best few: more hits
+    /// for more time (0, the default: verify in vote order; 48 is a good start).
+    #[arg(long, default_value_t = 0)]
+    screen: usize,
 }
 
 impl SearchArgs {
     fn prior(&self) -> Prior {
         Prior { region: self.region, angle_deg: self.angle_deg, scale: self.scale }
+    }
+
+    fn config(&self) -> LocalizerConfig {
+        LocalizerConfig { max_bases: self.bases, screened_candidates: self.screen, ..LocalizerConfig::default() }
     }
 }
 
@@ -199,7 +207,7 @@ fn run(cli: Cli) -> Result<()> {
         },
         Command::Locate { map, eyes, search, json, overlay, map_image } => {
             let wafer = WaferMap::load(&map)?;
-            let config = LocalizerConfig { max_bases: search.bases, ..LocalizerConfig::default() };
+            let config = search.config();
             let localizer = Localizer::new(&wafer, config).context("bad --bases")?;
             let prior = search.prior();
             prior.validate().context("bad prior")?;

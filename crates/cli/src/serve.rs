@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use serde::Deserialize;
 use serde_json::{json, Value};
-use waferloc::{Localizer, LocalizerConfig, Prior, Region, WaferMap, Window};
+use waferloc::{Localizer, Prior, Region, WaferMap, Window};
 
 use crate::answer::{error_json, Answerer};
 use crate::{parse_window, SearchArgs};
@@ -63,7 +63,7 @@ fn prior_of(req: &Request, defaults: &Prior) -> Result<Prior, String> {
 }
 
 pub fn run(map: &WaferMap, search: &SearchArgs) -> Result<()> {
-    let config = LocalizerConfig { max_bases: search.bases, ..LocalizerConfig::default() };
+    let config = search.config();
     let localizer = Localizer::new(map, config).context("bad --bases")?;
     let defaults = search.prior();
     defaults.validate().context("bad prior")?;

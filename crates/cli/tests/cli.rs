@@ -131,6 +131,15 @@ fn build_info_and_locate_a_batch_in_both_formats_with_priors() {
     let wrong = answer(&[format!("--angle-deg={}±10", angle + 90.0)]);
     assert_eq!(wrong["status"], "not_found", "{wrong}");
 
+    // Screening candidates before verification answers the same batch as well.
+    let mut cmd = bin();
+    cmd.arg("locate").arg(&map).args(["--json", "--screen", "48"]);
+    for (p, _) in &eyes {
+        cmd.arg(p);
+    }
+    let screened = json_lines(&ok(&cmd.output().unwrap()));
+    assert!(check_answers(&screened, &truth, [0.0, 0.0]) >= 5, "{screened:?}");
+
     // The readable table.
     let table = ok(&bin().arg("locate").arg(&map).arg(&eyes[0].0).arg(&eyes[1].0).output().unwrap());
     assert!(table.lines().count() == 3 && table.contains("status") && table.contains("found"), "{table}");

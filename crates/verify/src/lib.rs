@@ -20,6 +20,7 @@
 //! Invariants: takes points and similarities, never hash entries; deterministic for a given seed;
 //! no I/O.
 
+mod screen;
 mod similarity;
 
 use rand::{Rng, SeedableRng};
@@ -27,6 +28,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use spade::{DelaunayTriangulation, HasPosition, HierarchyHintGenerator, Point2, Triangulation};
 
+pub use screen::Coverage;
 pub use similarity::Similarity;
 
 /// What can go wrong in verification.

@@ -5,8 +5,8 @@ use waferloc_features::{detect_corners, Corner, DetectorConfig, GrayImage};
 use waferloc_hash::{select_bases, Vote, VoteConfig, VoteStats};
 use waferloc_quadtree::Region;
 use waferloc_verify::{
-    chance_log10, local_chance_rate, model_chance_rate, verify, EyeFeatures, Hypothesis, MapPoints, Similarity,
-    VerifyConfig,
+    chance_log10, local_chance_rate, model_chance_rate, verify, Coverage, EyeFeatures, Hypothesis, MapPoints,
+    Similarity, VerifyConfig,
 };
 
 use crate::map::WaferMap;
@@ -35,6 +35,14 @@ pub struct LocalizerConfig {
     pub ambiguity_ratio: f64,
     /// Poses whose centres differ by more than this are distinct, map px. Default 3.
     pub distinct_px: f64,
+    /// Screening: when above 0, each vote returns up to this many candidates, each is scored by
+    /// how many map points its pose brings within `verify.search_tolerance_px` of an eye feature
+    /// (a bitmap look-up per point), and only the best `vote.max_candidates` of them (and none
+    /// below 85 % of the best's count) are verified. Votes alone rank the true basis among many
+    /// look-alikes on a repetitive layout; screening buys hits with time (`docs/BENCHMARKS.md`).
+    /// Default 0: candidates in vote order.
+    #[serde(default)]
+    pub screened_candidates: usize,
     /// Stop early once a pose has been accepted with log10 false alarms at most this
     /// (and at least two bases have been tried). Default −60.
     pub early_stop_log10: f64,
@@ -52,6 +60,7 @@ impl Default for LocalizerConfig {
             ambiguity_ratio: 0.85,
             distinct_px: 3.0,
             early_stop_log10: -60.0,
+            screened_candidates: 0,
         }
     }
 }
@@ -63,6 +72,9 @@ impl LocalizerConfig {
         let bad = |field: &'static str, value: f64| Err(Error::InvalidConfig { field, value });
         if self.max_bases == 0 || self.max_bases > 64 {
             return bad("max_bases", self.max_bases as f64);
+        }
+        if self.screened_candidates > 4096 {
+            return bad("screened_candidates", self.screened_candidates as f64);
         }
         let v = &self.vote;
         if !(v.feature_sigma_px.is_finite() && v.feature_sigma_px > 0.0) {
@@ -286,6 +298,15 @@ pub struct Localizer<'m> {
     config: LocalizerConfig,
 }
 
+/// A candidate pose waiting for verification.
+struct Pending {
+    initial: Similarity,
+    center: [f64; 2],
+    /// Map points its pose brings onto eye features (0 without screening).
+    hits: usize,
+    basis: u32,
+}
+
 struct Scored {
     hypothesis: Hypothesis,
     center: [f64; 2],
@@ -366,19 +387,25 @@ impl<'m> Localizer<'m> {
         let [s_lo, s_hi] = self.map.index().config().scale_range;
         let reach = s_hi * (field.0 as f64).hypot(field.1 as f64) / 2.0;
         let filter = region.map(|r| self.map.index().region_filter(&r.grown(reach)));
+        let screening = cfg.screened_candidates > 0;
+        let coverage = screening.then(|| Coverage::new(&eye_features, cfg.verify.search_tolerance_px));
+        let vote_cfg =
+            VoteConfig { max_candidates: cfg.vote.max_candidates.max(cfg.screened_candidates), ..cfg.vote.clone() };
         let mut scored: Vec<Scored> = Vec::new();
         let mut votes: Vec<Vote> = Vec::new();
+        let mut pending: Vec<Pending> = Vec::new();
         let mut any_candidate = false;
         for (k, &(e1, e2)) in bases.iter().enumerate() {
             for order in [(e1, e2), (e2, e1)] {
                 votes.clear();
-                self.map.index().vote(&corners, order, filter.as_deref(), &cfg.vote, &mut trace.stats, &mut votes);
+                pending.clear();
+                self.map.index().vote(&corners, order, filter.as_deref(), &vote_cfg, &mut trace.stats, &mut votes);
+                any_candidate |= !votes.is_empty();
                 let top = votes.first().map_or(0, |v| v.votes);
                 for v in &votes {
-                    any_candidate = true;
-                    // Candidates far behind this basis's best are rarely right; they cost a
-                    // verification each.
-                    if 2 * v.votes < top {
+                    // Without screening, candidates far behind this basis's best are rarely
+                    // right; they cost a verification each.
+                    if !screening && 2 * v.votes < top {
                         continue;
                     }
                     let Some((m1, m2)) = self.map.index().basis_points(v.basis) else { continue };
@@ -402,11 +429,38 @@ impl<'m> Localizer<'m> {
                     if scored.iter().any(|s| dist(s.center, center) <= SAME_POSE_PX) {
                         continue; // Already verified this pose.
                     }
-                    let (map_pts, map_dirs) = self.map.points_near(&initial, field);
+                    let hits = match &coverage {
+                        None => 0,
+                        Some(coverage) => {
+                            if pending.iter().any(|p| dist(p.center, center) <= SAME_POSE_PX) {
+                                continue;
+                            }
+                            let Some(to_eye) = initial.inverse() else { continue };
+                            let hits = self.map.count_near(&initial, field, |p| coverage.covers(to_eye.apply(p)));
+                            if hits < cfg.verify.min_inliers {
+                                continue;
+                            }
+                            hits
+                        }
+                    };
+                    pending.push(Pending { initial, center, hits, basis: v.basis });
+                }
+                if screening {
+                    // The best few by the map points their poses bring onto eye features.
+                    pending.sort_by(|a, b| b.hits.cmp(&a.hits).then(a.basis.cmp(&b.basis)));
+                    pending.truncate(cfg.vote.max_candidates);
+                    let floor = pending.first().map_or(0.0, |p| p.hits as f64 * SCREEN_FRACTION);
+                    pending.retain(|p| p.hits as f64 >= floor);
+                }
+                for c in &pending {
+                    if scored.iter().any(|s| dist(s.center, c.center) <= SAME_POSE_PX) {
+                        continue; // Verified by an earlier candidate of this vote.
+                    }
+                    let (map_pts, map_dirs) = self.map.points_near(&c.initial, field);
                     trace.verifications += 1;
-                    let seed = (k as u64) << 32 | v.basis as u64;
+                    let seed = (k as u64) << 32 | c.basis as u64;
                     let map_side = MapPoints { points: &map_pts, directions: &map_dirs };
-                    if let Some(h) = verify(&eye_features, map_side, &initial, &cfg.verify, seed) {
+                    if let Some(h) = verify(&eye_features, map_side, &c.initial, &cfg.verify, seed) {
                         let center = h.transform.apply(eye_center(field));
                         // A pose at a scale the map does not serve is no answer.
                         let s = h.transform.scale();
@@ -604,6 +658,9 @@ impl<'m> Localizer<'m> {
 /// relative scale: candidates are held to a prior only this loosely before verification.
 const PRIOR_SLACK_DEG: f64 = 3.0;
 const PRIOR_SLACK_SCALE: f64 = 0.04;
+
+/// Screened candidates with fewer hits than this fraction of the best one's are not verified.
+const SCREEN_FRACTION: f64 = 0.85;
 
 /// Poses whose centres lie this close are taken as the same when a basis points at them, px.
 const SAME_POSE_PX: f64 = 8.0;

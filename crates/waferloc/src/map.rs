@@ -192,18 +192,34 @@ impl WaferMap {
     /// Map feature positions and bisectors under the footprint of a `field` placed by `eye_to_map`, with a
     /// small margin.
     pub fn points_near(&self, eye_to_map: &Similarity, field: (u32, u32)) -> (Vec<[f64; 2]>, Vec<f64>) {
-        let (w, h) = (field.0 as f64 - 0.5, field.1 as f64 - 0.5);
-        let corners = [[-0.5, -0.5], [w, -0.5], [-0.5, h], [w, h]].map(|p| eye_to_map.apply(p));
-        let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
-        for c in corners {
-            x0 = x0.min(c[0]);
-            y0 = y0.min(c[1]);
-            x1 = x1.max(c[0]);
-            y1 = y1.max(c[1]);
-        }
         self.tree
-            .query(&Region::new(x0, y0, x1, y1).grown(4.0))
+            .query(&footprint(eye_to_map, field))
             .map(|(p, i)| (*p, self.features[*i as usize].bisector as f64))
             .unzip()
     }
+
+    /// How many of the map features [`WaferMap::points_near`] would return satisfy `test` (given
+    /// the feature's position, map px), without copying them.
+    pub fn count_near(
+        &self,
+        eye_to_map: &Similarity,
+        field: (u32, u32),
+        mut test: impl FnMut([f64; 2]) -> bool,
+    ) -> usize {
+        self.tree.query(&footprint(eye_to_map, field)).filter(|(p, _)| test(*p)).count()
+    }
+}
+
+/// The box, map px, holding a `field` placed by `eye_to_map`, with a margin of 4 px.
+fn footprint(eye_to_map: &Similarity, field: (u32, u32)) -> Region {
+    let (w, h) = (field.0 as f64 - 0.5, field.1 as f64 - 0.5);
+    let corners = [[-0.5, -0.5], [w, -0.5], [-0.5, h], [w, h]].map(|p| eye_to_map.apply(p));
+    let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+    for c in corners {
+        x0 = x0.min(c[0]);
+        y0 = y0.min(c[1]);
+        x1 = x1.max(c[0]);
+        y1 = y1.max(c[1]);
+    }
+    Region::new(x0, y0, x1, y1).grown(4.0)
 }

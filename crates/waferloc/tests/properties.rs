@@ -30,10 +30,14 @@ fn fixture() -> &'static Fixture {
 }
 
 fn localize(pose: &Pose) -> (Localization, waferloc_synth::EyeTruth) {
+    localize_with(pose, LocalizerConfig::default())
+}
+
+fn localize_with(pose: &Pose, config: LocalizerConfig) -> (Localization, waferloc_synth::EyeTruth) {
     let f = fixture();
     let view = f.wafer.view_at(pose);
     let img = GrayImage::from_u8(view.width, view.height, &view.pixels).unwrap();
-    let loc = Localizer::new(&f.map, LocalizerConfig::default()).unwrap();
+    let loc = Localizer::new(&f.map, config).unwrap();
     (loc.localize(&img).unwrap(), view.truth)
 }
 
@@ -72,12 +76,12 @@ fn unlocatable_centres() -> &'static [[f64; 2]] {
     })
 }
 
-fn config(cases: u32) -> ProptestConfig {
+fn config_cases(cases: u32) -> ProptestConfig {
     ProptestConfig { cases, rng_seed: RngSeed::Fixed(20261213), failure_persistence: None, ..ProptestConfig::default() }
 }
 
 proptest! {
-    #![proptest_config(config(40))]
+    #![proptest_config(config_cases(40))]
 
     /// Whatever the view shows, an answer that says found is found at the view's pose.
     #[test]
@@ -90,7 +94,7 @@ proptest! {
 }
 
 proptest! {
-    #![proptest_config(config(24))]
+    #![proptest_config(config_cases(24))]
 
     /// A view over blank or periodic content is never found at a wrong pose.
     #[test]
@@ -103,25 +107,50 @@ proptest! {
     }
 }
 
-/// The other half of the promise, as a rate: views over locatable content (at most 30 % of the
-/// field blank or periodic) are found at their pose. Not every one is (a basis can miss), so
-/// this is measured over 120 seeded poses rather than claimed for each.
-#[test]
-fn views_over_locatable_content_are_found_at_their_pose() {
+/// Of `n` seeded views over locatable content (at most 30 % of the field blank or periodic), how
+/// many are found at their pose, and how many found elsewhere.
+fn found_at_pose(n: usize, config: &LocalizerConfig) -> (usize, usize) {
     let mut runner = proptest::test_runner::TestRunner::new_with_rng(
-        config(1),
+        config_cases(1),
         proptest::test_runner::TestRng::from_seed(proptest::test_runner::RngAlgorithm::ChaCha, &[7; 32]),
     );
-    let (mut tried, mut found) = (0, 0);
-    while tried < 120 {
+    let (mut tried, mut found, mut wrong) = (0, 0, 0);
+    while tried < n {
         let p = pose().new_tree(&mut runner).unwrap().current();
         let truth = fixture().wafer.view_at(&p).truth;
         if !truth.locatable() || truth.unlocatable_fraction > 0.3 {
             continue;
         }
         tried += 1;
-        found += at_pose(&localize(&p).0, &p) as usize;
+        let answer = localize_with(&p, config.clone()).0;
+        found += at_pose(&answer, &p) as usize;
+        wrong += (answer.found().is_some() && !at_pose(&answer, &p)) as usize;
     }
-    eprintln!("{found} of {tried} views over locatable content found at their pose");
-    assert!(found * 100 >= tried * 90, "{found} of {tried} found at their pose");
+    (found, wrong)
+}
+
+/// The other half of the promise, as a rate: views over locatable content are found at their
+/// pose. Not every one is (a basis can miss), so this is measured over 120 seeded poses rather
+/// than claimed for each. (One of these 120 is found turned by 180° and shifted, a known
+/// structural false alarm: `docs/BENCHMARKS.md`, "Why false alarms remain".)
+#[test]
+fn views_over_locatable_content_are_found_at_their_pose() {
+    let (found, wrong) = found_at_pose(120, &LocalizerConfig::default());
+    eprintln!("{found} of 120 views over locatable content found at their pose, {wrong} elsewhere");
+    assert!(found * 100 >= 120 * 90, "{found} of 120 found at their pose, {wrong} elsewhere");
+}
+
+/// Screening candidates by projection before verifying them changes which candidates are
+/// verified, not what an answer means: as many views found at their pose, and no more found
+/// elsewhere than in vote order, on the same views.
+#[test]
+fn screened_candidates_find_views_at_their_pose() {
+    let screened = LocalizerConfig { screened_candidates: 48, ..LocalizerConfig::default() };
+    let (found, wrong) = found_at_pose(60, &screened);
+    let (found_plain, wrong_plain) = found_at_pose(60, &LocalizerConfig::default());
+    eprintln!("of 60 views: screening {found} found at their pose, {wrong} elsewhere; vote order {found_plain}, {wrong_plain}");
+    assert!(
+        found * 100 >= 60 * 90 && wrong <= wrong_plain,
+        "screening: {found} of 60 found at their pose, {wrong} elsewhere"
+    );
 }
