@@ -505,8 +505,66 @@ impl<'m> Localizer<'m> {
 
     /// Poses that explain the eye-point as well as `best` does but elsewhere: the best pose
     /// shifted by the map's own most frequent displacement vectors (its lattice, where the
-    /// structure repeats), re-verified. Empty when the map around the pose does not repeat.
+    /// structure repeats), and turned by 180° about the point where the eye-point's features and
+    /// the map's meet most often in the middle (Manhattan rectangles match themselves turned half
+    /// a circle), each re-verified. Empty when neither explains the eye-point as well.
     fn repeats(&self, best: &Scored, eye: &EyeFeatures) -> Vec<[f64; 4]> {
+        let mut out = self.lattice_repeats(best, eye);
+        out.extend(self.half_turns(best, eye));
+        out
+    }
+
+    /// The best pose turned by 180° about an eye point `c`, `x ↦ T(2c − x)`, for the few `c` that
+    /// the most (eye feature, projected map feature) pairs have as their midpoint, re-verified;
+    /// kept when it explains at least as many features as the best. (Stricter than
+    /// `ambiguity_ratio`: a layout's half-turn commonly explains most of a view, and when it
+    /// explains fewer points than the best pose, the best pose is the right one; when it explains
+    /// as many or more, the best pose was a coin toss or wrong.)
+    fn half_turns(&self, best: &Scored, eye: &EyeFeatures) -> Vec<[f64; 4]> {
+        let cfg = &self.config;
+        let field = eye.field();
+        let t = best.hypothesis.transform;
+        let Some(to_eye) = t.inverse() else { return Vec::new() };
+        let (pts, _) = self.map.points_near(&t, field);
+        // Midpoints in 2-px cells over the field.
+        const CELL: f64 = 2.0;
+        let (cw, ch) = ((field.0 as f64 / CELL).ceil() as usize, (field.1 as f64 / CELL).ceil() as usize);
+        let mut votes = vec![0u16; cw * ch];
+        for m in &pts {
+            let q = to_eye.apply(*m);
+            for e in eye.points() {
+                let c = [(q[0] + e[0]) / 2.0 / CELL, (q[1] + e[1]) / 2.0 / CELL];
+                if c[0] >= 0.0 && c[1] >= 0.0 && (c[0] as usize) < cw && (c[1] as usize) < ch {
+                    let k = c[1] as usize * cw + c[0] as usize;
+                    votes[k] = votes[k].saturating_add(1);
+                }
+            }
+        }
+        // A half-turn that explains as many points as the best puts most of its matches' midpoints
+        // in one cell (half of them, where the centre falls near a cell's edge).
+        let floor = (0.5 * best.hypothesis.inliers.len() as f64).max(cfg.verify.min_inliers as f64) as u16;
+        let mut top: Vec<(u16, usize)> =
+            votes.iter().enumerate().filter(|(_, &v)| v >= floor).map(|(k, &v)| (v, k)).collect();
+        top.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
+        let mut out = Vec::new();
+        for &(_, k) in top.iter().take(2) {
+            let c = [((k % cw) as f64 + 0.5) * CELL, ((k / cw) as f64 + 0.5) * CELL];
+            let shift = t.apply([2.0 * c[0], 2.0 * c[1]]);
+            let turned = Similarity { a: -t.a, b: -t.b, tx: shift[0], ty: shift[1] };
+            let (sp, sd) = self.map.points_near(&turned, field);
+            let side = MapPoints { points: &sp, directions: &sd };
+            if let Some(h) = verify(eye, side, &turned, &cfg.verify, 11) {
+                if h.inliers.len() >= best.hypothesis.inliers.len() {
+                    out.push(h.transform.to_array());
+                    break;
+                }
+            }
+        }
+        out
+    }
+
+    /// The lattice part of [`Localizer::repeats`].
+    fn lattice_repeats(&self, best: &Scored, eye: &EyeFeatures) -> Vec<[f64; 4]> {
         let cfg = &self.config;
         let field = eye.field();
         let t = best.hypothesis.transform;

@@ -159,3 +159,48 @@ fn angle_and_scale_priors_keep_the_truth_and_rule_out_the_rest() {
         assert!(loc.localize_with(&img, &bad).is_err(), "{bad:?}");
     }
 }
+
+/// A field whose layout is the same turned by 180° about its centre (rectangles placed in pairs,
+/// each the other's half-turn) tells 0° from 180° no better than a coin: the answer is ambiguous,
+/// with both poses among the candidates, never one of them found.
+#[test]
+fn a_field_symmetric_under_a_half_turn_is_ambiguous() {
+    let (w, h) = (768u32, 768u32);
+    let mut px = vec![40f32; (w * h) as usize];
+    // A fixed pseudo-random set of rectangles (an LCG: no generator needed for 60 boxes).
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    let mut next = |n: u32| {
+        state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((state >> 33) % n as u64) as u32
+    };
+    for _ in 0..60 {
+        let (x0, y0) = (next(w - 40), next(h - 40));
+        let (x1, y1) = (x0 + 6 + next(34), y0 + 6 + next(34));
+        for y in y0..y1 {
+            for x in x0..x1 {
+                px[(y * w + x) as usize] = 200.0;
+                px[((h - 1 - y) * w + (w - 1 - x)) as usize] = 200.0;
+            }
+        }
+    }
+    let image = GrayImage::new(w, h, px).unwrap();
+    let map = WaferMap::from_source(w, h, 0.5, &MapConfig::default(), |x, y, tw, th| {
+        let mut out = Vec::with_capacity((tw * th) as usize);
+        for yy in y..y + th {
+            out.extend_from_slice(&image.pixels()[(yy * w + x) as usize..(yy * w + x + tw) as usize]);
+        }
+        GrayImage::new(tw, th, out)
+    })
+    .unwrap();
+    // The 256 × 256 view centred on the symmetry centre (383.5, 383.5), unrotated.
+    let mut view = Vec::with_capacity(256 * 256);
+    for y in 256..512u32 {
+        view.extend_from_slice(&image.pixels()[(y * w + 256) as usize..(y * w + 512) as usize]);
+    }
+    let eye = GrayImage::new(256, 256, view).unwrap();
+    let answer = Localizer::new(&map, LocalizerConfig::default()).unwrap().localize(&eye).unwrap();
+    let Localization::Ambiguous { candidates } = &answer else { panic!("not ambiguous: {answer:?}") };
+    let angle = |t: &[f64; 4]| t[1].atan2(t[0]).to_degrees();
+    assert!(candidates.iter().any(|t| angle(t).abs() < 1.0), "{candidates:?}");
+    assert!(candidates.iter().any(|t| (angle(t).abs() - 180.0).abs() < 1.0), "{candidates:?}");
+}
