@@ -509,8 +509,10 @@ impl<'m> Localizer<'m> {
     /// the map's meet most often in the middle (Manhattan rectangles match themselves turned half
     /// a circle), each re-verified. Empty when neither explains the eye-point as well.
     fn repeats(&self, best: &Scored, eye: &EyeFeatures) -> Vec<[f64; 4]> {
-        let mut out = self.lattice_repeats(best, eye);
-        out.extend(self.half_turns(best, eye));
+        // The map points under the best pose, read once for both kinds of repeat.
+        let (pts, _) = self.map.points_near(&best.hypothesis.transform, eye.field());
+        let mut out = self.lattice_repeats(best, &pts, eye);
+        out.extend(self.half_turns(best, &pts, eye));
         out
     }
 
@@ -520,17 +522,16 @@ impl<'m> Localizer<'m> {
     /// `ambiguity_ratio`: a layout's half-turn commonly explains most of a view, and when it
     /// explains fewer points than the best pose, the best pose is the right one; when it explains
     /// as many or more, the best pose was a coin toss or wrong.)
-    fn half_turns(&self, best: &Scored, eye: &EyeFeatures) -> Vec<[f64; 4]> {
+    fn half_turns(&self, best: &Scored, pts: &[[f64; 2]], eye: &EyeFeatures) -> Vec<[f64; 4]> {
         let cfg = &self.config;
         let field = eye.field();
         let t = best.hypothesis.transform;
         let Some(to_eye) = t.inverse() else { return Vec::new() };
-        let (pts, _) = self.map.points_near(&t, field);
         // Midpoints in 2-px cells over the field.
         const CELL: f64 = 2.0;
         let (cw, ch) = ((field.0 as f64 / CELL).ceil() as usize, (field.1 as f64 / CELL).ceil() as usize);
         let mut votes = vec![0u16; cw * ch];
-        for m in &pts {
+        for m in pts {
             let q = to_eye.apply(*m);
             for e in eye.points() {
                 let c = [(q[0] + e[0]) / 2.0 / CELL, (q[1] + e[1]) / 2.0 / CELL];
@@ -563,12 +564,11 @@ impl<'m> Localizer<'m> {
         out
     }
 
-    /// The lattice part of [`Localizer::repeats`].
-    fn lattice_repeats(&self, best: &Scored, eye: &EyeFeatures) -> Vec<[f64; 4]> {
+    /// The lattice part of [`Localizer::repeats`]; `pts` are the map points under the best pose.
+    fn lattice_repeats(&self, best: &Scored, pts: &[[f64; 2]], eye: &EyeFeatures) -> Vec<[f64; 4]> {
         let cfg = &self.config;
         let field = eye.field();
         let t = best.hypothesis.transform;
-        let (pts, _) = self.map.points_near(&t, field);
         let reach = 0.6 * t.scale() * field.0.min(field.1) as f64;
         let mut hist: std::collections::HashMap<(i64, i64), usize> = std::collections::HashMap::new();
         for (i, p) in pts.iter().enumerate() {
