@@ -1,5 +1,7 @@
 //! The hash table: every (basis, neighbour) of the map under its key, and voting.
 
+use std::sync::Arc;
+
 use serde::{Deserialize, Serialize};
 use waferloc_features::Corner;
 use waferloc_quadtree::{Region, ZGrid};
@@ -158,10 +160,43 @@ pub struct HashIndex {
     basis_zkey: Vec<u32>,
     #[serde(with = "crate::raw")]
     bin_start: Vec<u32>,
-    /// Not serialized: map files store the entries apart, read straight into memory
-    /// ([`HashIndex::entries`], [`HashIndex::set_entries`]).
+    /// Not serialized: map files store the entries apart, read straight into memory or mapped
+    /// ([`HashIndex::entries`], [`HashIndex::set_entries`], [`HashIndex::set_shared_entries`]).
     #[serde(skip)]
-    entries: Vec<u32>,
+    entries: Entries,
+}
+
+/// Entries that live outside the index and are only read: for instance the entry section of a
+/// map file mapped into memory. [`HashIndex::set_shared_entries`] takes one.
+pub type SharedEntries = Arc<dyn AsRef<[u32]> + Send + Sync>;
+
+/// Where the entries are: built here, or shared.
+#[derive(Clone)]
+enum Entries {
+    Owned(Vec<u32>),
+    Shared(SharedEntries),
+}
+
+impl Default for Entries {
+    fn default() -> Self {
+        Self::Owned(Vec::new())
+    }
+}
+
+impl Entries {
+    fn as_slice(&self) -> &[u32] {
+        match self {
+            Self::Owned(v) => v,
+            Self::Shared(s) => (**s).as_ref(),
+        }
+    }
+}
+
+impl std::fmt::Debug for Entries {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let kind = if matches!(self, Self::Owned(_)) { "owned" } else { "shared" };
+        write!(f, "{} {kind} entries", self.as_slice().len())
+    }
 }
 
 /// A vote count for one stored basis.
@@ -357,6 +392,7 @@ impl HashIndex {
             entries[fill[bin as usize] as usize] = id;
             fill[bin as usize] += 1;
         });
+        let entries = Entries::Owned(entries);
         Ok(Self { config, keys, grid, points, orientations, bisectors, bases, basis_zkey, bin_start, entries })
     }
 
@@ -374,7 +410,8 @@ impl HashIndex {
         // Folds, not short-circuiting searches: these run over hundreds of millions of words
         // when a large map loads, and folds vectorise.
         let ascending = |v: &[u32]| v.windows(2).fold(true, |ok, w| ok & (w[0] <= w[1]));
-        if !ascending(&self.bin_start) || self.bin_start.last().copied() != Some(self.entries.len() as u32) {
+        let entries = self.entries();
+        if !ascending(&self.bin_start) || self.bin_start.last().copied() != Some(entries.len() as u32) {
             return Err("bin offsets out of order or out of range".into());
         }
         let n = self.points.len();
@@ -388,8 +425,8 @@ impl HashIndex {
         if !self.bases.is_empty() && top_point as usize >= n {
             return Err("a basis names a feature that does not exist".into());
         }
-        let top_basis = self.entries.iter().fold(0u32, |m, &e| m.max(e));
-        if !self.entries.is_empty() && top_basis as usize >= self.bases.len() {
+        let top_basis = entries.iter().fold(0u32, |m, &e| m.max(e));
+        if !entries.is_empty() && top_basis as usize >= self.bases.len() {
             return Err("an entry names a basis that does not exist".into());
         }
         Ok(())
@@ -413,17 +450,22 @@ impl HashIndex {
     /// The entries (basis ids), bin after bin. Serializing an index leaves them out: a map file
     /// writes them apart, as raw words, so that loading reads them straight into place.
     pub fn entries(&self) -> &[u32] {
-        &self.entries
+        self.entries.as_slice()
     }
 
     /// Puts back the entries of an index deserialized without them; [`HashIndex::check`] after.
     pub fn set_entries(&mut self, entries: Vec<u32>) {
-        self.entries = entries;
+        self.entries = Entries::Owned(entries);
+    }
+
+    /// Like [`HashIndex::set_entries`], with entries held elsewhere and only read (a mapped file).
+    pub fn set_shared_entries(&mut self, entries: SharedEntries) {
+        self.entries = Entries::Shared(entries);
     }
 
     /// Number of entries.
     pub fn entry_count(&self) -> usize {
-        self.entries.len()
+        self.entries().len()
     }
 
     /// Number of bins.
@@ -440,7 +482,7 @@ impl HashIndex {
     /// Bytes held, by part: `(entries, bases, points, bins)`.
     pub fn memory_bytes(&self) -> MemoryAccount {
         MemoryAccount {
-            entries: self.entries.len() * 4,
+            entries: self.entry_count() * 4,
             bases: self.bases.len() * (8 + 4),
             points: self.points.len() * (8 + 4),
             bins: self.bin_start.len() * 4,
@@ -476,6 +518,7 @@ impl HashIndex {
         let dphi = cfg.orientation_tolerance_deg.to_radians();
         let reach = self.config.neighbourhood * frame.length;
         let mid = frame.midpoint();
+        let entries = self.entries();
         let mut ids: Vec<u32> = Vec::with_capacity(1024);
         for (k, q) in eye.iter().enumerate() {
             if k == e1 || k == e2 {
@@ -492,8 +535,7 @@ impl HashIndex {
             let start = ids.len();
             stats.bins += self.keys.for_each_bin_near(w, r, phi, dphi, |bin| {
                 let bin = self.keys.with_class(bin, class);
-                let run =
-                    &self.entries[self.bin_start[bin as usize] as usize..self.bin_start[bin as usize + 1] as usize];
+                let run = &entries[self.bin_start[bin as usize] as usize..self.bin_start[bin as usize + 1] as usize];
                 match filter {
                     None => ids.extend_from_slice(run),
                     Some(ranges) => {

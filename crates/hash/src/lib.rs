@@ -25,7 +25,7 @@ mod index;
 mod raw;
 mod select;
 
-pub use index::{Basis, HashIndex, IndexConfig, MemoryAccount, Vote, VoteConfig, VoteStats};
+pub use index::{Basis, HashIndex, IndexConfig, MemoryAccount, SharedEntries, Vote, VoteConfig, VoteStats};
 pub use key::Binning;
 pub use select::select_bases;
 

@@ -130,6 +130,11 @@ impl WaferMap {
         self.index.set_entries(entries);
     }
 
+    /// Puts back index entries that stay where they are (a mapped map file).
+    pub(crate) fn set_shared_entries(&mut self, entries: waferloc_hash::SharedEntries) {
+        self.index.set_shared_entries(entries);
+    }
+
     /// Checks the invariants localization relies on (for a map read from a file).
     pub(crate) fn check(&self) -> Result<(), String> {
         if self.width == 0 || self.height == 0 {

@@ -1,11 +1,14 @@
 //! The map file. A 24-byte header — magic `WFLOCMAP`, format version, payload length, CRC-32 of
 //! the payload — then the payload: the length of the map's description (u64 LE), the description
-//! (the `WaferMap` serialized with bincode 2 through serde, without the index entries), and the
-//! index entries as raw little-endian `u32` words. bincode is flagged unmaintained
-//! (RUSTSEC-2025-0141) and 3.0.0 on crates.io is a `compile_error!` placeholder; 2.0.1 is pinned.
+//! (the `WaferMap` serialized with bincode 2 through serde, without the index entries), zero to
+//! three zero bytes so that the entries start at a multiple of 4 in the file, and the index
+//! entries as raw little-endian `u32` words. bincode is flagged unmaintained (RUSTSEC-2025-0141)
+//! and 3.0.0 on crates.io is a `compile_error!` placeholder; 2.0.1 is pinned.
 //!
-//! The entries are most of a map's bytes (3.4 GB of 3.6 for 10,000 tiles), so they are read
-//! straight from the file into their final place: one copy, checksummed as it goes.
+//! The entries are most of a map's bytes (3.4 GB of 3.6 for 10,000 tiles). [`WaferMap::load`]
+//! maps the file into memory read-only and uses the entries where they lie, so loading costs one
+//! parallel pass of the checksum over the file's pages and no copy; [`WaferMap::save`] writes a
+//! new file and renames it into place, so a process that has the old one mapped keeps reading it.
 //!
 //! Loading never panics and never allocates more than the file holds: the header is checked
 //! first (wrong magic, another version, a truncated or padded file), every length against the
@@ -13,15 +16,16 @@
 //! as their elements actually decode; then every invariant localization relies on is checked.
 
 use std::fs;
-use std::io::{Read, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use crate::map::WaferMap;
 
 /// The first eight bytes of every map file.
 pub const MAGIC: [u8; 8] = *b"WFLOCMAP";
 /// The format version this build reads and writes.
-pub const FORMAT_VERSION: u32 = 3;
+pub const FORMAT_VERSION: u32 = 4;
 const HEADER: usize = 8 + 4 + 8 + 4;
 
 /// What can go wrong reading or writing a map file. Every variant names the file.
@@ -103,6 +107,11 @@ fn header(len: u64, crc: u32) -> [u8; HEADER] {
     h
 }
 
+/// Zero bytes after a description of `len` bytes, so that the entries start 4-aligned.
+fn padding(len: u64) -> usize {
+    ((4 - (HEADER as u64 + 8 + len) % 4) % 4) as usize
+}
+
 /// The entries as little-endian bytes (a view on little-endian machines, a copy elsewhere).
 fn entry_bytes(entries: &[u32]) -> std::borrow::Cow<'_, [u8]> {
     if cfg!(target_endian = "little") {
@@ -110,6 +119,12 @@ fn entry_bytes(entries: &[u32]) -> std::borrow::Cow<'_, [u8]> {
     } else {
         std::borrow::Cow::Owned(entries.iter().flat_map(|e| e.to_le_bytes()).collect())
     }
+}
+
+/// Where a map file's entries lie: `offset..offset + len` of its bytes, both checked.
+struct EntrySpan {
+    offset: usize,
+    len: usize,
 }
 
 impl WaferMap {
@@ -122,37 +137,37 @@ impl WaferMap {
     fn write_to(&self, description: &[u8], out: &mut impl Write) -> std::io::Result<()> {
         let entries = entry_bytes(self.index().entries());
         let meta_len = (description.len() as u64).to_le_bytes();
+        let pad = [0u8; 3];
+        let pad = &pad[..padding(description.len() as u64)];
         let mut crc = crc32fast::Hasher::new();
-        for part in [&meta_len[..], description, &entries] {
+        for part in [&meta_len[..], description, pad, &entries] {
             crc.update(part);
         }
-        let len = (8 + description.len() + entries.len()) as u64;
+        let len = (8 + description.len() + pad.len() + entries.len()) as u64;
         out.write_all(&header(len, crc.finalize()))?;
-        out.write_all(&meta_len)?;
-        out.write_all(description)?;
-        out.write_all(&entries)
+        for part in [&meta_len[..], description, pad, &entries] {
+            out.write_all(part)?;
+        }
+        Ok(())
     }
 
-    /// Reads a map file of `total` bytes from `input`; `path` names it in errors. The entries
-    /// are read by `read_entries(buffer, offset in the file)`, which returns their checksum.
-    fn read_from(
-        input: &mut impl Read,
-        total: u64,
+    /// Reads a whole map file held in `bytes`; `path` names it in errors. The entries are handed
+    /// to `put_entries` with their place in `bytes`, once the checksum has passed.
+    fn parse(
+        bytes: &[u8],
         path: &Path,
-        read_entries: impl FnOnce(&mut [u32], u64) -> std::io::Result<crc32fast::Hasher>,
+        put_entries: impl FnOnce(&mut WaferMap, EntrySpan),
     ) -> Result<Self, MapFileError> {
         let path_buf = || path.to_path_buf();
-        let io = |source| MapFileError::Io { path: path_buf(), source };
         let decode = |message: String| MapFileError::Decode { path: path_buf(), message };
-        let mut head = [0u8; HEADER];
-        let got = read_up_to(input, &mut head).map_err(io)?;
-        if got < 8 || head[..8] != MAGIC {
+        let total = bytes.len() as u64;
+        if bytes.len() < 8 || bytes[..8] != MAGIC {
             return Err(MapFileError::NotAMapFile { path: path_buf() });
         }
-        if got < HEADER {
+        if bytes.len() < HEADER {
             return Err(MapFileError::Truncated { path: path_buf(), expected: HEADER as u64, actual: total });
         }
-        let word = |r: std::ops::Range<usize>| head[r].iter().rev().fold(0u64, |acc, &b| acc << 8 | b as u64);
+        let word = |r: std::ops::Range<usize>| bytes[r].iter().rev().fold(0u64, |acc, &b| acc << 8 | b as u64);
         let version = word(8..12) as u32;
         if version != FORMAT_VERSION {
             return Err(MapFileError::UnsupportedVersion {
@@ -166,36 +181,31 @@ impl WaferMap {
         if expected != total {
             return Err(MapFileError::Truncated { path: path_buf(), expected, actual: total });
         }
-        let mut crc = crc32fast::Hasher::new();
-        let mut meta_len = [0u8; 8];
         if len < 8 {
             return Err(decode(format!("payload of {len} bytes holds no description length")));
         }
-        input.read_exact(&mut meta_len).map_err(io)?;
-        crc.update(&meta_len);
-        let meta_len = u64::from_le_bytes(meta_len);
+        let meta_len = word(HEADER..HEADER + 8);
         let rest = len - 8;
-        if meta_len > rest || (rest - meta_len) % 4 != 0 {
+        let fits = meta_len <= rest && (rest - meta_len) >= padding(meta_len) as u64;
+        if !fits || (rest - meta_len - padding(meta_len) as u64) % 4 != 0 {
             return Err(decode(format!("description of {meta_len} bytes does not fit a payload of {len}")));
         }
-        // Both allocations are bounded by the file's own size, checked above.
-        let mut description = vec![0u8; meta_len as usize];
-        input.read_exact(&mut description).map_err(io)?;
-        crc.update(&description);
-        let mut entries = vec![0u32; ((rest - meta_len) / 4) as usize];
-        crc.combine(&read_entries(&mut entries, HEADER as u64 + 8 + meta_len).map_err(io)?);
+        // Every offset below is within `bytes`, checked above.
+        let described = HEADER + 8 + meta_len as usize;
+        let span =
+            EntrySpan { offset: described + padding(meta_len), len: bytes.len() - described - padding(meta_len) };
+        let crc =
+            checksum(&bytes[HEADER..], 64 << 20).map_err(|source| MapFileError::Io { path: path_buf(), source })?;
         if crc.finalize() != word(20..24) as u32 {
             return Err(MapFileError::Corrupt { path: path_buf() });
         }
-        if cfg!(target_endian = "big") {
-            entries.iter_mut().for_each(|e| *e = u32::from_le(*e));
-        }
+        let description = &bytes[HEADER + 8..described];
         let (mut map, used): (WaferMap, usize) =
-            bincode::serde::decode_from_slice(&description, config()).map_err(|e| decode(e.to_string()))?;
+            bincode::serde::decode_from_slice(description, config()).map_err(|e| decode(e.to_string()))?;
         if used != description.len() {
             return Err(decode(format!("{} trailing bytes", description.len() - used)));
         }
-        map.set_entries(entries);
+        put_entries(&mut map, span);
         map.check().map_err(decode)?;
         Ok(map)
     }
@@ -207,112 +217,110 @@ impl WaferMap {
         Ok(out)
     }
 
-    /// A map from map-file bytes; `path` only names the source in errors.
+    /// A map from map-file bytes (its entries copied out of them); `path` only names the source
+    /// in errors.
     pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self, MapFileError> {
-        Self::read_from(&mut std::io::Cursor::new(bytes), bytes.len() as u64, path, |entries, offset| {
-            // read_from has checked that the entries fill the rest of the bytes.
-            let from = bytes.get(offset as usize..).unwrap_or_default();
-            let dst: &mut [u8] = bytemuck::cast_slice_mut(entries);
-            let n = dst.len().min(from.len());
-            dst[..n].copy_from_slice(&from[..n]);
-            let mut crc = crc32fast::Hasher::new();
-            crc.update(&dst[..n]);
-            Ok(crc)
+        Self::parse(bytes, path, |map, span| {
+            let mut words = vec![0u32; span.len / 4];
+            bytemuck::cast_slice_mut::<u32, u8>(&mut words)
+                .copy_from_slice(&bytes[span.offset..span.offset + span.len]);
+            if cfg!(target_endian = "big") {
+                words.iter_mut().for_each(|w| *w = u32::from_le(*w));
+            }
+            map.set_entries(words);
         })
     }
 
-    /// Writes the map file.
+    /// Writes the map file: to a new file beside `path`, renamed over it when complete, so that
+    /// neither a reader that has the old file mapped nor a crash mid-write sees a partial map.
     pub fn save(&self, path: &Path) -> Result<(), MapFileError> {
         let io = |source| MapFileError::Io { path: path.to_path_buf(), source };
         let description = self.description()?;
-        let mut f = std::io::BufWriter::new(fs::File::create(path).map_err(io)?);
-        self.write_to(&description, &mut f).map_err(io)?;
-        f.flush().map_err(io)
+        let mut name = path.file_name().unwrap_or_default().to_os_string();
+        name.push(format!(".{}.partial", std::process::id()));
+        let partial = path.with_file_name(name);
+        let written = (|| {
+            let mut f = std::io::BufWriter::new(fs::File::create(&partial)?);
+            self.write_to(&description, &mut f)?;
+            f.into_inner().map_err(|e| e.into_error())?.sync_all()?;
+            fs::rename(&partial, path)
+        })();
+        if written.is_err() {
+            fs::remove_file(&partial).ok();
+        }
+        written.map_err(io)
     }
 
     /// Reads a map file.
     ///
-    /// The entries — most of the file — are read in a few parallel pieces straight into place,
-    /// each checksummed by its own thread (CRC-32 pieces combine): loading costs about one copy
-    /// of the file, spread over the cores.
+    /// The file is mapped into memory read-only and the index uses its entries where they lie:
+    /// loading is one pass of the checksum over the file (on parallel threads) and the decoding
+    /// of the small description, with no copy of the entries. The file must not be changed or
+    /// truncated by another program while the map is in use (waferloc's own [`WaferMap::save`]
+    /// replaces a file instead of rewriting it). On big-endian machines the entries are copied.
     pub fn load(path: &Path) -> Result<Self, MapFileError> {
         let io = |source| MapFileError::Io { path: path.to_path_buf(), source };
-        let mut f = fs::File::open(path).map_err(io)?;
-        let total = f.metadata().map_err(io)?.len();
-        let file = f.try_clone().map_err(io)?;
-        Self::read_from(&mut f, total, path, |entries, offset| read_in_pieces(&file, entries, offset, 64 << 20))
+        let file = fs::File::open(path).map_err(io)?;
+        if cfg!(target_endian = "big") || file.metadata().map_err(io)?.len() < HEADER as u64 {
+            return Self::from_bytes(&fs::read(path).map_err(io)?, path);
+        }
+        let mapped = Arc::new(map_read_only(&file).map_err(io)?);
+        Self::parse(&mapped[..], path, |map, span| {
+            let words = MappedEntries { file: mapped.clone(), offset: span.offset, len: span.len };
+            map.set_shared_entries(Arc::new(words));
+        })
     }
 }
 
-/// Reads `entries` from `file` at `offset` in pieces of at least `min_piece` bytes on parallel
-/// threads; their checksum.
-#[cfg(unix)]
-fn read_in_pieces(
-    file: &fs::File,
-    entries: &mut [u32],
-    offset: u64,
-    min_piece: usize,
-) -> std::io::Result<crc32fast::Hasher> {
-    use std::os::unix::fs::FileExt;
-    let bytes: &mut [u8] = bytemuck::cast_slice_mut(entries);
+/// Maps `file` into memory, read-only, with its pages read in ahead.
+#[allow(unsafe_code)]
+fn map_read_only(file: &fs::File) -> std::io::Result<memmap2::Mmap> {
+    // SAFETY: the mapping is read-only and owned by the map that uses it. Undefined behaviour
+    // would need another program to truncate or rewrite the file while it is mapped;
+    // `WaferMap::save` never does (it renames a new file into place), and `WaferMap::load`
+    // documents the requirement.
+    unsafe { memmap2::MmapOptions::new().populate().map(file) }
+}
+
+/// A map file's entry words, read in place from its mapping.
+struct MappedEntries {
+    file: Arc<memmap2::Mmap>,
+    offset: usize,
+    len: usize,
+}
+
+impl AsRef<[u32]> for MappedEntries {
+    fn as_ref(&self) -> &[u32] {
+        // `parse` checked the span; the mapping is page-aligned and the offset a multiple of 4,
+        // so the cast cannot fail: the empty slice is never seen.
+        let bytes = self.file.get(self.offset..self.offset + self.len).unwrap_or_default();
+        bytemuck::try_cast_slice(bytes).unwrap_or_default()
+    }
+}
+
+/// The CRC-32 of `bytes`, computed in pieces of at least `min_piece` bytes on parallel threads
+/// (CRC-32 pieces combine).
+fn checksum(bytes: &[u8], min_piece: usize) -> std::io::Result<crc32fast::Hasher> {
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(8);
-    // Pieces of at least `min_piece` (a whole number of words): small maps are read in one.
-    let piece = bytes.len().div_ceil(threads).max(min_piece).div_ceil(4) * 4;
-    let crcs: Vec<std::io::Result<crc32fast::Hasher>> = std::thread::scope(|scope| {
+    let piece = bytes.len().div_ceil(threads).max(min_piece).max(1);
+    let pieces: Vec<Option<crc32fast::Hasher>> = std::thread::scope(|scope| {
         let handles: Vec<_> = bytes
-            .chunks_mut(piece)
-            .enumerate()
-            .map(|(k, chunk)| {
+            .chunks(piece)
+            .map(|chunk| {
                 scope.spawn(move || {
-                    file.read_exact_at(chunk, offset + (k * piece) as u64)?;
                     let mut crc = crc32fast::Hasher::new();
                     crc.update(chunk);
-                    Ok(crc)
+                    crc
                 })
             })
             .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().unwrap_or_else(|_| Err(std::io::Error::other("a reading thread panicked"))))
-            .collect()
+        handles.into_iter().map(|h| h.join().ok()).collect()
     });
     let mut crc = crc32fast::Hasher::new();
-    for c in crcs {
-        crc.combine(&c?);
+    for piece in pieces {
+        crc.combine(&piece.ok_or_else(|| std::io::Error::other("a checksum thread panicked"))?);
     }
     Ok(crc)
-}
-
-/// Reads `entries` from `file` at `offset`; their checksum.
-#[cfg(not(unix))]
-fn read_in_pieces(
-    file: &fs::File,
-    entries: &mut [u32],
-    offset: u64,
-    _min_piece: usize,
-) -> std::io::Result<crc32fast::Hasher> {
-    use std::io::{Seek, SeekFrom};
-    let mut f = file;
-    f.seek(SeekFrom::Start(offset))?;
-    let bytes: &mut [u8] = bytemuck::cast_slice_mut(entries);
-    f.read_exact(bytes)?;
-    let mut crc = crc32fast::Hasher::new();
-    crc.update(bytes);
-    Ok(crc)
-}
-
-/// Reads as much of `buf` as the input holds; returns how much.
-fn read_up_to(input: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
-    let mut got = 0;
-    while got < buf.len() {
-        match input.read(&mut buf[got..]) {
-            Ok(0) => break,
-            Ok(n) => got += n,
-            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
-            Err(e) => return Err(e),
-        }
-    }
-    Ok(got)
 }
 
 #[cfg(test)]
@@ -344,7 +352,7 @@ mod tests {
         let back = WaferMap::from_bytes(&bytes, Path::new("m.wlm")).unwrap();
         assert_eq!(back.to_bytes().unwrap(), bytes);
         assert_eq!(back.features(), map.features());
-        // And through a file, whose entries load in pieces.
+        // And through a file, whose entries are used where they lie in its mapping.
         let file = std::env::temp_dir().join(format!("waferloc-mapfile-{}.wlm", std::process::id()));
         map.save(&file).unwrap();
         assert_eq!(std::fs::read(&file).unwrap(), bytes);
@@ -377,18 +385,10 @@ mod tests {
     }
 
     #[test]
-    fn entries_read_in_pieces_equal_one_read() {
-        let words: Vec<u32> = (0..100_003u32).map(|i| i.wrapping_mul(2_654_435_761)).collect();
-        let file = std::env::temp_dir().join(format!("waferloc-pieces-{}.bin", std::process::id()));
-        let mut bytes = vec![7u8; 13];
-        bytes.extend(words.iter().flat_map(|w| w.to_le_bytes()));
-        std::fs::write(&file, &bytes).unwrap();
-        let f = std::fs::File::open(&file).unwrap();
-        let mut back = vec![0u32; words.len()];
-        let crc = read_in_pieces(&f, &mut back, 13, 4096).unwrap();
-        assert_eq!(back, words);
-        assert_eq!(crc.finalize(), crc32fast::hash(&bytes[13..]));
-        std::fs::remove_file(&file).ok();
+    fn checksum_in_pieces_equals_one_pass() {
+        let bytes: Vec<u8> = (0..100_003u32).map(|i| (i.wrapping_mul(2_654_435_761) >> 24) as u8).collect();
+        assert_eq!(checksum(&bytes, 4096).unwrap().finalize(), crc32fast::hash(&bytes));
+        assert_eq!(checksum(&[], 4096).unwrap().finalize(), crc32fast::hash(&[]));
     }
 
     #[test]
