@@ -7,6 +7,7 @@ use waferloc_features::Corner;
 use waferloc_quadtree::{Region, ZGrid};
 
 use crate::key::{corner_class, orientation_key, voting_sigma, wrap_quarter, BasisFrame, Binning, KeySpace};
+use crate::packed::PackedBins;
 use crate::HashError;
 
 /// Bases whose orientation key is within 5° of ±45° are not stored: there the nearest layout
@@ -158,33 +159,33 @@ pub struct HashIndex {
     bases: Vec<Basis>,
     #[serde(with = "crate::raw")]
     basis_zkey: Vec<u32>,
-    #[serde(with = "crate::raw")]
-    bin_start: Vec<u32>,
-    /// Not serialized: map files store the entries apart, read straight into memory or mapped
-    /// ([`HashIndex::entries`], [`HashIndex::set_entries`], [`HashIndex::set_shared_entries`]).
+    /// The bins: entry counts, Rice parameters, block heads ([`crate::packed`]).
+    bins: PackedBins,
+    /// The bins' code. Not serialized: map files store it apart, read into memory or mapped
+    /// ([`HashIndex::codes`], [`HashIndex::set_codes`], [`HashIndex::set_shared_codes`]).
     #[serde(skip)]
-    entries: Entries,
+    codes: Codes,
 }
 
-/// Entries that live outside the index and are only read: for instance the entry section of a
-/// map file mapped into memory. [`HashIndex::set_shared_entries`] takes one.
-pub type SharedEntries = Arc<dyn AsRef<[u32]> + Send + Sync>;
+/// The bins' code held outside the index and only read: for instance the code section of a map
+/// file mapped into memory. [`HashIndex::set_shared_codes`] takes one.
+pub type SharedCodes = Arc<dyn AsRef<[u8]> + Send + Sync>;
 
-/// Where the entries are: built here, or shared.
+/// Where the code is: built here, or shared.
 #[derive(Clone)]
-enum Entries {
-    Owned(Vec<u32>),
-    Shared(SharedEntries),
+enum Codes {
+    Owned(Vec<u8>),
+    Shared(SharedCodes),
 }
 
-impl Default for Entries {
+impl Default for Codes {
     fn default() -> Self {
         Self::Owned(Vec::new())
     }
 }
 
-impl Entries {
-    fn as_slice(&self) -> &[u32] {
+impl Codes {
+    fn as_slice(&self) -> &[u8] {
         match self {
             Self::Owned(v) => v,
             Self::Shared(s) => (**s).as_ref(),
@@ -192,10 +193,10 @@ impl Entries {
     }
 }
 
-impl std::fmt::Debug for Entries {
+impl std::fmt::Debug for Codes {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let kind = if matches!(self, Self::Owned(_)) { "owned" } else { "shared" };
-        write!(f, "{} {kind} entries", self.as_slice().len())
+        write!(f, "{} bytes of {kind} code", self.as_slice().len())
     }
 }
 
@@ -308,8 +309,9 @@ impl HashIndex {
     /// `neighbourhood` basis lengths of its midpoint is stored under its key.
     ///
     /// # Runtime
-    /// O(F·b·n) time and O(F·b·n) memory of 4 bytes per entry, for F features with b bases each
-    /// and n neighbours per basis (both set by the density of features, not the map's size).
+    /// O(F·b·n) time and O(F·b·n) memory (4 bytes per entry while building, about 2 once
+    /// packed), for F features with b bases each and n neighbours per basis (both set by the
+    /// density of features, not the map's size).
     pub fn build(features: &[Corner], width: f64, height: f64, config: IndexConfig) -> Result<Self, HashError> {
         config.validate()?;
         if features.len() >= u32::MAX as usize / 2 {
@@ -392,8 +394,10 @@ impl HashIndex {
             entries[fill[bin as usize] as usize] = id;
             fill[bin as usize] += 1;
         });
-        let entries = Entries::Owned(entries);
-        Ok(Self { config, keys, grid, points, orientations, bisectors, bases, basis_zkey, bin_start, entries })
+        let (bins, codes) = PackedBins::pack(&bin_start, &entries)?;
+        drop(entries);
+        let codes = Codes::Owned(codes);
+        Ok(Self { config, keys, grid, points, orientations, bisectors, bases, basis_zkey, bins, codes })
     }
 
     /// Checks the invariants that voting relies on (for an index read from a file): every offset
@@ -404,16 +408,13 @@ impl HashIndex {
         if self.keys != self.config.key_space() {
             return Err("key space does not match the index config".into());
         }
-        if self.bin_start.len() != self.keys.len() + 1 {
-            return Err(format!("{} bin offsets for {} bins", self.bin_start.len(), self.keys.len()));
+        if self.bins.len() != self.keys.len() {
+            return Err(format!("{} bins for a key space of {}", self.bins.len(), self.keys.len()));
         }
-        // Folds, not short-circuiting searches: these run over hundreds of millions of words
-        // when a large map loads, and folds vectorise.
+        self.bins.check(self.codes().len(), self.bases.len())?;
+        // Folds, not short-circuiting searches: these run over tens of millions of words when a
+        // large map loads, and folds vectorise.
         let ascending = |v: &[u32]| v.windows(2).fold(true, |ok, w| ok & (w[0] <= w[1]));
-        let entries = self.entries();
-        if !ascending(&self.bin_start) || self.bin_start.last().copied() != Some(entries.len() as u32) {
-            return Err("bin offsets out of order or out of range".into());
-        }
         let n = self.points.len();
         if self.orientations.len() != n || self.bisectors.len() != n {
             return Err("per-feature arrays differ in length".into());
@@ -424,10 +425,6 @@ impl HashIndex {
         let top_point = self.bases.iter().fold(0u32, |m, b| m.max(b.p1).max(b.p2));
         if !self.bases.is_empty() && top_point as usize >= n {
             return Err("a basis names a feature that does not exist".into());
-        }
-        let top_basis = entries.iter().fold(0u32, |m, &e| m.max(e));
-        if !entries.is_empty() && top_basis as usize >= self.bases.len() {
-            return Err("an entry names a basis that does not exist".into());
         }
         Ok(())
     }
@@ -447,25 +444,32 @@ impl HashIndex {
         self.bases.len()
     }
 
-    /// The entries (basis ids), bin after bin. Serializing an index leaves them out: a map file
-    /// writes them apart, as raw words, so that loading reads them straight into place.
-    pub fn entries(&self) -> &[u32] {
-        self.entries.as_slice()
+    /// The bins' code ([`crate::packed`]). Serializing an index leaves it out: a map file
+    /// writes it apart, so that loading can use it where it lies.
+    pub fn codes(&self) -> &[u8] {
+        self.codes.as_slice()
     }
 
-    /// Puts back the entries of an index deserialized without them; [`HashIndex::check`] after.
-    pub fn set_entries(&mut self, entries: Vec<u32>) {
-        self.entries = Entries::Owned(entries);
+    /// Puts back the code of an index deserialized without it; [`HashIndex::check`] after.
+    pub fn set_codes(&mut self, codes: Vec<u8>) {
+        self.codes = Codes::Owned(codes);
     }
 
-    /// Like [`HashIndex::set_entries`], with entries held elsewhere and only read (a mapped file).
-    pub fn set_shared_entries(&mut self, entries: SharedEntries) {
-        self.entries = Entries::Shared(entries);
+    /// Like [`HashIndex::set_codes`], with the code held elsewhere and only read (a mapped file).
+    pub fn set_shared_codes(&mut self, codes: SharedCodes) {
+        self.codes = Codes::Shared(codes);
+    }
+
+    /// The basis ids of bin `bin`, sorted (empty for an unknown bin).
+    pub fn bin_entries(&self, bin: usize) -> Vec<u32> {
+        let mut out = Vec::new();
+        self.bins.decode(self.codes(), bin, &mut out);
+        out
     }
 
     /// Number of entries.
     pub fn entry_count(&self) -> usize {
-        self.entries().len()
+        self.bins.entry_count()
     }
 
     /// Number of bins.
@@ -482,10 +486,10 @@ impl HashIndex {
     /// Bytes held, by part: `(entries, bases, points, bins)`.
     pub fn memory_bytes(&self) -> MemoryAccount {
         MemoryAccount {
-            entries: self.entry_count() * 4,
+            entries: self.codes().len(),
             bases: self.bases.len() * (8 + 4),
-            points: self.points.len() * (8 + 4),
-            bins: self.bin_start.len() * 4,
+            points: self.points.len() * (8 + 4 + 4),
+            bins: self.bins.table_bytes(),
         }
     }
 
@@ -518,7 +522,7 @@ impl HashIndex {
         let dphi = cfg.orientation_tolerance_deg.to_radians();
         let reach = self.config.neighbourhood * frame.length;
         let mid = frame.midpoint();
-        let entries = self.entries();
+        let codes = self.codes();
         let mut ids: Vec<u32> = Vec::with_capacity(1024);
         for (k, q) in eye.iter().enumerate() {
             if k == e1 || k == e2 {
@@ -535,14 +539,11 @@ impl HashIndex {
             let start = ids.len();
             stats.bins += self.keys.for_each_bin_near(w, r, phi, dphi, |bin| {
                 let bin = self.keys.with_class(bin, class);
-                let run = &entries[self.bin_start[bin as usize] as usize..self.bin_start[bin as usize + 1] as usize];
                 match filter {
-                    None => ids.extend_from_slice(run),
+                    None => self.bins.decode(codes, bin as usize, &mut ids),
                     Some(ranges) => {
                         for r in ranges {
-                            let a = run.partition_point(|&id| id < r.start);
-                            let b = run.partition_point(|&id| id < r.end);
-                            ids.extend_from_slice(&run[a..b]);
+                            self.bins.decode_range(codes, bin as usize, r.clone(), &mut ids);
                         }
                     }
                 }
@@ -601,13 +602,13 @@ impl HashIndex {
 /// Where an index's bytes go.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct MemoryAccount {
-    /// Hash entries (4 bytes each).
+    /// Hash entries: the bins' Rice code (about 2 bytes an entry).
     pub entries: usize,
     /// Bases (two feature ids and a Z key).
     pub bases: usize,
-    /// Feature positions and orientations.
+    /// Feature positions, orientations and corner directions.
     pub points: usize,
-    /// Bin offsets.
+    /// The bins' table: entry counts, Rice parameters and block heads.
     pub bins: usize,
 }
 

@@ -16,16 +16,20 @@
 //!   `waferloc-quadtree`): a regional vote visits only that region's entries.
 //! - The table grows linearly with the map's features: bases per feature and neighbours per basis
 //!   are bounded by the basis-length band and the neighbourhood radius.
+//! - Each bin's ids are stored as Rice-coded gaps ([`packed`]), about 2 bytes an entry; the code
+//!   is bytes the index may hold itself or only read ([`HashIndex::set_shared_codes`], a mapped
+//!   map file). A damaged code decodes to wrong ids, never to a panic.
 //! - No I/O, no randomness; verification lives elsewhere (this crate hands out basis ids and
 //!   points, not poses).
 
 pub mod key;
 
 mod index;
+pub mod packed;
 mod raw;
 mod select;
 
-pub use index::{Basis, HashIndex, IndexConfig, MemoryAccount, SharedEntries, Vote, VoteConfig, VoteStats};
+pub use index::{Basis, HashIndex, IndexConfig, MemoryAccount, SharedCodes, Vote, VoteConfig, VoteStats};
 pub use key::Binning;
 pub use select::select_bases;
 

@@ -125,14 +125,14 @@ impl WaferMap {
         Ok(Self { width, height, pixel_size_um, config: config.clone(), features, index, tree, source: None })
     }
 
-    /// Puts back the index entries a map file stores apart.
-    pub(crate) fn set_entries(&mut self, entries: Vec<u32>) {
-        self.index.set_entries(entries);
+    /// Puts back the index's code, which a map file stores apart.
+    pub(crate) fn set_codes(&mut self, codes: Vec<u8>) {
+        self.index.set_codes(codes);
     }
 
-    /// Puts back index entries that stay where they are (a mapped map file).
-    pub(crate) fn set_shared_entries(&mut self, entries: waferloc_hash::SharedEntries) {
-        self.index.set_shared_entries(entries);
+    /// Puts back the index's code, staying where it is (a mapped map file).
+    pub(crate) fn set_shared_codes(&mut self, codes: waferloc_hash::SharedCodes) {
+        self.index.set_shared_codes(codes);
     }
 
     /// Checks the invariants localization relies on (for a map read from a file).

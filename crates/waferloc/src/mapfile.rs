@@ -1,12 +1,12 @@
 //! The map file. A 24-byte header — magic `WFLOCMAP`, format version, payload length, CRC-32 of
 //! the payload — then the payload: the length of the map's description (u64 LE), the description
-//! (the `WaferMap` serialized with bincode 2 through serde, without the index entries), zero to
-//! three zero bytes so that the entries start at a multiple of 4 in the file, and the index
-//! entries as raw little-endian `u32` words. bincode is flagged unmaintained (RUSTSEC-2025-0141)
-//! and 3.0.0 on crates.io is a `compile_error!` placeholder; 2.0.1 is pinned.
+//! (the `WaferMap` serialized with bincode 2 through serde, without the index's code), and the
+//! code of the index's bins (`HashIndex::codes`, Rice-coded basis ids, `waferloc_hash::packed`).
+//! bincode is flagged unmaintained (RUSTSEC-2025-0141) and 3.0.0 on crates.io is a
+//! `compile_error!` placeholder; 2.0.1 is pinned.
 //!
-//! The entries are most of a map's bytes (3.4 GB of 3.6 for 10,000 tiles). [`WaferMap::load`]
-//! maps the file into memory read-only and uses the entries where they lie, so loading costs one
+//! The code is most of a map's bytes (four fifths for 10,000 tiles). [`WaferMap::load`] maps the
+//! file into memory read-only and the index reads its code where it lies, so loading costs one
 //! parallel pass of the checksum over the file's pages and no copy; [`WaferMap::save`] writes a
 //! new file and renames it into place, so a process that has the old one mapped keeps reading it.
 //!
@@ -107,57 +107,36 @@ fn header(len: u64, crc: u32) -> [u8; HEADER] {
     h
 }
 
-/// Zero bytes after a description of `len` bytes, so that the entries start 4-aligned.
-fn padding(len: u64) -> usize {
-    ((4 - (HEADER as u64 + 8 + len) % 4) % 4) as usize
-}
-
-/// The entries as little-endian bytes (a view on little-endian machines, a copy elsewhere).
-fn entry_bytes(entries: &[u32]) -> std::borrow::Cow<'_, [u8]> {
-    if cfg!(target_endian = "little") {
-        std::borrow::Cow::Borrowed(bytemuck::cast_slice(entries))
-    } else {
-        std::borrow::Cow::Owned(entries.iter().flat_map(|e| e.to_le_bytes()).collect())
-    }
-}
-
-/// Where a map file's entries lie: `offset..offset + len` of its bytes, both checked.
-struct EntrySpan {
+/// Where a map file's code lies: from `offset` to the end of its bytes (checked).
+struct CodeSpan {
     offset: usize,
-    len: usize,
 }
 
 impl WaferMap {
-    /// The map's description: everything but the index entries, bincode through serde.
+    /// The map's description: everything but the index's code, bincode through serde.
     fn description(&self) -> Result<Vec<u8>, MapFileError> {
         bincode::serde::encode_to_vec(self, config()).map_err(|e| MapFileError::Encode(e.to_string()))
     }
 
     /// Writes the map file, with its `description`, to `out`.
     fn write_to(&self, description: &[u8], out: &mut impl Write) -> std::io::Result<()> {
-        let entries = entry_bytes(self.index().entries());
+        let codes = self.index().codes();
         let meta_len = (description.len() as u64).to_le_bytes();
-        let pad = [0u8; 3];
-        let pad = &pad[..padding(description.len() as u64)];
         let mut crc = crc32fast::Hasher::new();
-        for part in [&meta_len[..], description, pad, &entries] {
+        for part in [&meta_len[..], description, codes] {
             crc.update(part);
         }
-        let len = (8 + description.len() + pad.len() + entries.len()) as u64;
+        let len = (8 + description.len() + codes.len()) as u64;
         out.write_all(&header(len, crc.finalize()))?;
-        for part in [&meta_len[..], description, pad, &entries] {
+        for part in [&meta_len[..], description, codes] {
             out.write_all(part)?;
         }
         Ok(())
     }
 
-    /// Reads a whole map file held in `bytes`; `path` names it in errors. The entries are handed
-    /// to `put_entries` with their place in `bytes`, once the checksum has passed.
-    fn parse(
-        bytes: &[u8],
-        path: &Path,
-        put_entries: impl FnOnce(&mut WaferMap, EntrySpan),
-    ) -> Result<Self, MapFileError> {
+    /// Reads a whole map file held in `bytes`; `path` names it in errors. The index's code is
+    /// handed to `put_codes` with its place in `bytes`, once the checksum has passed.
+    fn parse(bytes: &[u8], path: &Path, put_codes: impl FnOnce(&mut WaferMap, CodeSpan)) -> Result<Self, MapFileError> {
         let path_buf = || path.to_path_buf();
         let decode = |message: String| MapFileError::Decode { path: path_buf(), message };
         let total = bytes.len() as u64;
@@ -186,14 +165,12 @@ impl WaferMap {
         }
         let meta_len = word(HEADER..HEADER + 8);
         let rest = len - 8;
-        let fits = meta_len <= rest && (rest - meta_len) >= padding(meta_len) as u64;
-        if !fits || (rest - meta_len - padding(meta_len) as u64) % 4 != 0 {
+        if meta_len > rest {
             return Err(decode(format!("description of {meta_len} bytes does not fit a payload of {len}")));
         }
         // Every offset below is within `bytes`, checked above.
         let described = HEADER + 8 + meta_len as usize;
-        let span =
-            EntrySpan { offset: described + padding(meta_len), len: bytes.len() - described - padding(meta_len) };
+        let span = CodeSpan { offset: described };
         let crc =
             checksum(&bytes[HEADER..], 64 << 20).map_err(|source| MapFileError::Io { path: path_buf(), source })?;
         if crc.finalize() != word(20..24) as u32 {
@@ -205,7 +182,7 @@ impl WaferMap {
         if used != description.len() {
             return Err(decode(format!("{} trailing bytes", description.len() - used)));
         }
-        put_entries(&mut map, span);
+        put_codes(&mut map, span);
         map.check().map_err(decode)?;
         Ok(map)
     }
@@ -217,18 +194,10 @@ impl WaferMap {
         Ok(out)
     }
 
-    /// A map from map-file bytes (its entries copied out of them); `path` only names the source
-    /// in errors.
+    /// A map from map-file bytes (its index's code copied out of them); `path` only names the
+    /// source in errors.
     pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self, MapFileError> {
-        Self::parse(bytes, path, |map, span| {
-            let mut words = vec![0u32; span.len / 4];
-            bytemuck::cast_slice_mut::<u32, u8>(&mut words)
-                .copy_from_slice(&bytes[span.offset..span.offset + span.len]);
-            if cfg!(target_endian = "big") {
-                words.iter_mut().for_each(|w| *w = u32::from_le(*w));
-            }
-            map.set_entries(words);
-        })
+        Self::parse(bytes, path, |map, span| map.set_codes(bytes.get(span.offset..).unwrap_or_default().to_vec()))
     }
 
     /// Writes the map file: to a new file beside `path`, renamed over it when complete, so that
@@ -253,21 +222,20 @@ impl WaferMap {
 
     /// Reads a map file.
     ///
-    /// The file is mapped into memory read-only and the index uses its entries where they lie:
+    /// The file is mapped into memory read-only and the index reads its code where it lies:
     /// loading is one pass of the checksum over the file (on parallel threads) and the decoding
-    /// of the small description, with no copy of the entries. The file must not be changed or
-    /// truncated by another program while the map is in use (waferloc's own [`WaferMap::save`]
-    /// replaces a file instead of rewriting it). On big-endian machines the entries are copied.
+    /// of the description, with no copy of the code. The file must not be changed or truncated
+    /// by another program while the map is in use (waferloc's own [`WaferMap::save`] replaces a
+    /// file instead of rewriting it).
     pub fn load(path: &Path) -> Result<Self, MapFileError> {
         let io = |source| MapFileError::Io { path: path.to_path_buf(), source };
         let file = fs::File::open(path).map_err(io)?;
-        if cfg!(target_endian = "big") || file.metadata().map_err(io)?.len() < HEADER as u64 {
+        if file.metadata().map_err(io)?.len() < HEADER as u64 {
             return Self::from_bytes(&fs::read(path).map_err(io)?, path);
         }
         let mapped = Arc::new(map_read_only(&file).map_err(io)?);
         Self::parse(&mapped[..], path, |map, span| {
-            let words = MappedEntries { file: mapped.clone(), offset: span.offset, len: span.len };
-            map.set_shared_entries(Arc::new(words));
+            map.set_shared_codes(Arc::new(MappedCode { file: mapped.clone(), offset: span.offset }));
         })
     }
 }
@@ -282,19 +250,16 @@ fn map_read_only(file: &fs::File) -> std::io::Result<memmap2::Mmap> {
     unsafe { memmap2::MmapOptions::new().populate().map(file) }
 }
 
-/// A map file's entry words, read in place from its mapping.
-struct MappedEntries {
+/// A map file's code, read in place from its mapping.
+struct MappedCode {
     file: Arc<memmap2::Mmap>,
     offset: usize,
-    len: usize,
 }
 
-impl AsRef<[u32]> for MappedEntries {
-    fn as_ref(&self) -> &[u32] {
-        // `parse` checked the span; the mapping is page-aligned and the offset a multiple of 4,
-        // so the cast cannot fail: the empty slice is never seen.
-        let bytes = self.file.get(self.offset..self.offset + self.len).unwrap_or_default();
-        bytemuck::try_cast_slice(bytes).unwrap_or_default()
+impl AsRef<[u8]> for MappedCode {
+    fn as_ref(&self) -> &[u8] {
+        // `parse` checked the offset: the empty slice is never seen.
+        self.file.get(self.offset..).unwrap_or_default()
     }
 }
 
@@ -352,7 +317,7 @@ mod tests {
         let back = WaferMap::from_bytes(&bytes, Path::new("m.wlm")).unwrap();
         assert_eq!(back.to_bytes().unwrap(), bytes);
         assert_eq!(back.features(), map.features());
-        // And through a file, whose entries are used where they lie in its mapping.
+        // And through a file, whose code is used where it lies in its mapping.
         let file = std::env::temp_dir().join(format!("waferloc-mapfile-{}.wlm", std::process::id()));
         map.save(&file).unwrap();
         assert_eq!(std::fs::read(&file).unwrap(), bytes);
@@ -378,7 +343,7 @@ mod tests {
             let bytes = map.to_bytes().unwrap();
             let back = WaferMap::from_bytes(&bytes, Path::new("p.wlm")).unwrap();
             proptest::prop_assert_eq!(back.features(), map.features());
-            proptest::prop_assert_eq!(back.index().entries(), map.index().entries());
+            proptest::prop_assert_eq!(back.index().codes(), map.index().codes());
             proptest::prop_assert_eq!(back.source(), map.source());
             proptest::prop_assert_eq!(back.to_bytes().unwrap(), bytes);
         }

@@ -1,0 +1,403 @@
+//! The hash table's bins, packed: each bin's sorted basis ids stored as Rice-coded gaps.
+//!
+//! A bin of a large map holds hundreds to thousands of basis ids out of tens of millions, sorted
+//! (so that a map region is a few id runs per bin). Their gaps are what carries information: on
+//! the 1,000-tile map their mean is about 16,000, so 32-bit ids spend half their bits on
+//! nothing. Here every bin has a Rice parameter `k` (the best for its gaps, found near
+//! `log2(mean · ln 2)`), and its ids come in blocks of [`BLOCK`]: a block's first id is stored
+//! whole beside the byte where its code starts, and the other ids as gaps — first the `k` low
+//! bits of every gap, then every gap's `gap >> k` as that many zero bits and a one, least
+//! significant bit first. Two streams, so that decoding reads the low bits at fixed places,
+//! apart from the chain through the unary parts. Each bin's head (block index, count, `k`, and
+//! its first block's head) sits in one 16-byte record, so a vote reads one record and the code
+//! for a bin of up to [`BLOCK`] ids. About 1.9 bytes an entry instead of 4 (`docs/BENCHMARKS.md`);
+//! a region's run is found by a binary search over the block heads and decoded from there.
+//!
+//! The code itself is bytes kept apart from this table, so that a map file can hand them over
+//! in place. Decoding never reads out of bounds and never loops without consuming bits: a
+//! damaged code gives wrong ids (which the vote's callers look up with `Option`s), not a
+//! panic. The table's own structure is checked in O(bins + blocks) when a map loads.
+
+use serde::{Deserialize, Serialize};
+
+use crate::HashError;
+
+/// Ids per block: each block's head costs 8 bytes.
+pub const BLOCK: usize = 128;
+
+/// Entries a bin may hold: its count shares a word with its Rice parameter.
+const MAX_BIN_ENTRIES: u32 = 1 << 27;
+
+/// One bin's head: what a vote reads first, in one place (a cache line holds four).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, bytemuck::Pod, bytemuck::Zeroable)]
+#[repr(C)]
+struct BinHead {
+    /// Index of its first block in [`PackedBins::blocks`].
+    first_block: u32,
+    /// Entries `<< 5 |` the Rice parameter (0–31).
+    count_k: u32,
+    /// Its first block's head, repeated here: a bin of one block needs no other look-up.
+    first: BlockHead,
+}
+
+/// One block's head.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, bytemuck::Pod, bytemuck::Zeroable)]
+#[repr(C)]
+struct BlockHead {
+    /// The block's first id.
+    id: u32,
+    /// The byte of the code where its gaps start.
+    offset: u32,
+}
+
+/// The bins' table: a head per bin, a head per block.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub(crate) struct PackedBins {
+    #[serde(with = "crate::raw")]
+    bins: Vec<BinHead>,
+    #[serde(with = "crate::raw")]
+    blocks: Vec<BlockHead>,
+}
+
+/// Writes bits least significant first.
+struct BitWriter {
+    bytes: Vec<u8>,
+    acc: u64,
+    n: u32,
+}
+
+impl BitWriter {
+    fn put(&mut self, value: u64, bits: u32) {
+        debug_assert!(bits <= 32);
+        self.acc |= (value & ((1u64 << bits) - 1)) << self.n;
+        self.n += bits;
+        while self.n >= 8 {
+            self.bytes.push(self.acc as u8);
+            self.acc >>= 8;
+            self.n -= 8;
+        }
+    }
+
+    fn zeros(&mut self, mut count: u64) {
+        while count > 0 {
+            let c = count.min(32) as u32;
+            self.put(0, c);
+            count -= c as u64;
+        }
+    }
+
+    /// Pads to a byte boundary.
+    fn align(&mut self) {
+        if self.n > 0 {
+            self.put(0, 8 - self.n);
+        }
+    }
+}
+
+/// At least 57 bits of `codes` from bit `pos` on, low bits first; zeros past the end.
+#[inline(always)]
+fn window(codes: &[u8], pos: u64) -> u64 {
+    let i = (pos >> 3) as usize;
+    let word = match codes.get(i..i + 8) {
+        Some(w) => u64::from_le_bytes(w.try_into().unwrap_or([0; 8])),
+        None => {
+            let mut w = [0u8; 8];
+            let tail = codes.get(i..).unwrap_or_default();
+            let n = tail.len().min(8);
+            w[..n].copy_from_slice(&tail[..n]);
+            u64::from_le_bytes(w)
+        }
+    };
+    word >> (pos & 7)
+}
+
+/// Appends the `count` ids of a block — `first`, then the Rice-coded gaps (parameter `k`)
+/// from byte `offset` of `codes` on: the `count − 1` low parts of `k` bits, then the unary
+/// parts — to `out`. A damaged code stops early: at the end of the code, or where an id would
+/// pass `u32::MAX`.
+fn decode_block(codes: &[u8], offset: u32, first: u32, count: usize, k: u32, out: &mut Vec<u32>) {
+    if count == 0 {
+        return;
+    }
+    out.push(first);
+    let (end, mask) = (codes.len() as u64 * 8, (1u64 << k) - 1);
+    let low = offset as u64 * 8;
+    // The unary stream: `buf` holds `have` of its bits, from bit `upos` of the code on.
+    let mut upos = low + (count as u64 - 1) * k as u64;
+    let (mut buf, mut have) = (window(codes, upos), 57u32);
+    let mut id = first as u64;
+    for i in 0..count as u64 - 1 {
+        let mut q = 0u64;
+        loop {
+            let z = buf.trailing_zeros();
+            if z < have {
+                q += z as u64;
+                buf = (buf >> z) >> 1;
+                have -= z + 1;
+                upos += z as u64 + 1;
+                break;
+            }
+            // A long unary part, or the buffer ran dry: refill past what was read.
+            q += have as u64;
+            upos += have as u64;
+            if upos > end {
+                return;
+            }
+            (buf, have) = (window(codes, upos), 57);
+        }
+        if have < 32 {
+            (buf, have) = (window(codes, upos), 57);
+        }
+        let r = window(codes, low + i * k as u64) & mask;
+        id += (q << k) | r;
+        if upos > end || id > u32::MAX as u64 {
+            return;
+        }
+        out.push(id as u32);
+    }
+}
+
+/// The Rice parameter that codes `gaps` (their sum and count) in the fewest bits, near
+/// `log2(mean · ln 2)`.
+fn best_k(gaps: &[u32]) -> u32 {
+    if gaps.is_empty() {
+        return 0;
+    }
+    let mean = gaps.iter().map(|&g| g as f64).sum::<f64>() / gaps.len() as f64;
+    let guess = (mean * std::f64::consts::LN_2).max(1.0).log2().floor() as u32;
+    let cost = |k: u32| gaps.iter().map(|&g| (g >> k) as u64).sum::<u64>() + (k as u64 + 1) * gaps.len() as u64;
+    (guess.saturating_sub(1)..=(guess + 1).min(31)).min_by_key(|&k| cost(k)).unwrap_or(guess.min(31))
+}
+
+impl BinHead {
+    fn count(&self) -> usize {
+        (self.count_k >> 5) as usize
+    }
+
+    fn k(&self) -> u32 {
+        self.count_k & 31
+    }
+}
+
+impl PackedBins {
+    /// Packs `entries`, bin after bin (`entry_start` has `bins + 1` offsets into it; every
+    /// bin's ids sorted). Returns the table and the code.
+    pub(crate) fn pack(entry_start: &[u32], entries: &[u32]) -> Result<(Self, Vec<u8>), HashError> {
+        let bins = entry_start.len().saturating_sub(1);
+        let mut me = Self { bins: Vec::with_capacity(bins), blocks: Vec::with_capacity(entries.len() / BLOCK + bins) };
+        let mut out = BitWriter { bytes: Vec::with_capacity(entries.len() * 2 + 8), acc: 0, n: 0 };
+        let mut gaps: Vec<u32> = Vec::new();
+        for b in 0..bins {
+            let ids = entries.get(entry_start[b] as usize..entry_start[b + 1] as usize).unwrap_or_default();
+            if ids.len() >= MAX_BIN_ENTRIES as usize {
+                return Err(HashError::TooManyFeatures(entries.len()));
+            }
+            gaps.clear();
+            gaps.extend(ids.chunks(BLOCK).flat_map(|block| block.windows(2).map(|w| w[1].wrapping_sub(w[0]))));
+            let k = best_k(&gaps);
+            let first_block = me.blocks.len() as u32;
+            for block in ids.chunks(BLOCK) {
+                if out.bytes.len() >= u32::MAX as usize {
+                    return Err(HashError::TooManyFeatures(entries.len()));
+                }
+                me.blocks.push(BlockHead { id: block[0], offset: out.bytes.len() as u32 });
+                // The low bits of every gap, then their unary parts: two streams, so that
+                // decoding reads the low bits at fixed places, apart from the unary chain.
+                for w in block.windows(2) {
+                    out.put(w[1].wrapping_sub(w[0]) as u64, k);
+                }
+                for w in block.windows(2) {
+                    out.zeros((w[1].wrapping_sub(w[0]) >> k) as u64);
+                    out.put(1, 1);
+                }
+                out.align();
+            }
+            let first = me.blocks.get(first_block as usize).copied().unwrap_or_default();
+            me.bins.push(BinHead { first_block, count_k: (ids.len() as u32) << 5 | k, first });
+        }
+        // Eight bytes of slack, so that every window of a block's code reads a whole word.
+        out.bytes.extend_from_slice(&[0; 8]);
+        Ok((me, out.bytes))
+    }
+
+    /// Number of bins.
+    pub(crate) fn len(&self) -> usize {
+        self.bins.len()
+    }
+
+    /// Number of entries.
+    pub(crate) fn entry_count(&self) -> usize {
+        self.bins.iter().map(BinHead::count).sum()
+    }
+
+    /// Bytes of the table (the code apart).
+    pub(crate) fn table_bytes(&self) -> usize {
+        self.bins.len() * std::mem::size_of::<BinHead>() + self.blocks.len() * std::mem::size_of::<BlockHead>()
+    }
+
+    /// Appends the ids of block `j` (of `bin`, whose ids from this block on number `left`).
+    fn block(&self, codes: &[u8], bin: &BinHead, j: usize, left: usize, out: &mut Vec<u32>) {
+        let head = if j == bin.first_block as usize { Some(&bin.first) } else { self.blocks.get(j) };
+        if let Some(h) = head {
+            decode_block(codes, h.offset, h.id, left.min(BLOCK), bin.k(), out);
+        }
+    }
+
+    /// Appends bin `b`'s ids to `out`.
+    pub(crate) fn decode(&self, codes: &[u8], b: usize, out: &mut Vec<u32>) {
+        let Some(bin) = self.bins.get(b) else { return };
+        let (j0, n) = (bin.first_block as usize, bin.count());
+        out.reserve(n);
+        for (i, j) in (j0..j0 + n.div_ceil(BLOCK)).enumerate() {
+            self.block(codes, bin, j, n - i * BLOCK, out);
+        }
+    }
+
+    /// Appends bin `b`'s ids within `range` to `out`: a binary search over the block heads, then
+    /// decoding from the block that may hold the range's first id.
+    pub(crate) fn decode_range(&self, codes: &[u8], b: usize, range: std::ops::Range<u32>, out: &mut Vec<u32>) {
+        let Some(bin) = self.bins.get(b) else { return };
+        let (j0, n) = (bin.first_block as usize, bin.count());
+        let heads = self.blocks.get(j0..j0 + n.div_ceil(BLOCK)).unwrap_or_default();
+        // The last block that starts below the range (ids may repeat across a block boundary).
+        let from = heads.partition_point(|h| h.id < range.start).saturating_sub(1);
+        let to = heads.partition_point(|h| h.id < range.end);
+        for i in from..to {
+            let start = out.len();
+            self.block(codes, bin, j0 + i, n - i * BLOCK, out);
+            let mut kept = start;
+            for i in start..out.len() {
+                let id = out[i];
+                if range.contains(&id) {
+                    out[kept] = id;
+                    kept += 1;
+                }
+            }
+            out.truncate(kept);
+        }
+    }
+
+    /// Checks the table against a code of `code_len` bytes and `ids` possible ids: every bin's
+    /// blocks where the bins before it end, block offsets in order and within the code, block
+    /// heads sorted within each bin and below `ids`. `Err` says what is wrong.
+    pub(crate) fn check(&self, code_len: usize, ids: usize) -> Result<(), String> {
+        let mut next_block = 0usize;
+        for (b, bin) in self.bins.iter().enumerate() {
+            let blocks = bin.count().div_ceil(BLOCK);
+            let heads = self.blocks.get(next_block..next_block + blocks);
+            let Some(heads) = heads.filter(|_| bin.first_block as usize == next_block) else {
+                return Err(format!("bin {b}: its blocks are not where the bins before it end"));
+            };
+            if heads.first().is_some_and(|h| *h != bin.first) {
+                return Err(format!("bin {b}: its head disagrees with its first block"));
+            }
+            let sorted = heads.windows(2).fold(true, |ok, w| ok & (w[0].id <= w[1].id));
+            if !sorted || heads.last().is_some_and(|h| h.id as usize >= ids) {
+                return Err(format!("bin {b}: block heads out of order or naming no basis"));
+            }
+            next_block += blocks;
+        }
+        if next_block != self.blocks.len() {
+            return Err("blocks that belong to no bin".into());
+        }
+        let in_order = self.blocks.windows(2).fold(true, |ok, w| ok & (w[0].offset <= w[1].offset));
+        if !in_order || self.blocks.last().is_some_and(|h| h.offset as usize > code_len) {
+            return Err("block offsets out of order or beyond the code".into());
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// Bins of sorted ids with repeats, small and huge gaps, and empty bins.
+    fn bins() -> impl Strategy<Value = Vec<Vec<u32>>> {
+        let bin = prop_oneof![
+            Just(Vec::new()),
+            prop::collection::vec(0u32..1000, 0..300),
+            prop::collection::vec(0u32..40_000_000, 0..600),
+            prop::collection::vec(prop_oneof![0u32..5, u32::MAX - 5..=u32::MAX], 0..200),
+        ];
+        prop::collection::vec(bin, 0..12).prop_map(|mut bins| {
+            bins.iter_mut().for_each(|b| b.sort_unstable());
+            bins
+        })
+    }
+
+    fn packed(bins: &[Vec<u32>]) -> (PackedBins, Vec<u8>) {
+        let mut start = vec![0u32];
+        for b in bins {
+            start.push(start[start.len() - 1] + b.len() as u32);
+        }
+        let flat: Vec<u32> = bins.concat();
+        PackedBins::pack(&start, &flat).unwrap()
+    }
+
+    proptest! {
+        /// Every bin decodes to its ids; a range decodes to the ids in it; the table checks.
+        #[test]
+        fn packing_round_trips(bins in bins(), lo in 0u32..50_000_000, len in 0u32..20_000_000) {
+            let (p, codes) = packed(&bins);
+            prop_assert!(p.check(codes.len(), usize::MAX).is_ok());
+            prop_assert_eq!(p.entry_count(), bins.iter().map(Vec::len).sum::<usize>());
+            for (b, ids) in bins.iter().enumerate() {
+                let mut got = Vec::new();
+                p.decode(&codes, b, &mut got);
+                prop_assert_eq!(&got, ids);
+                let hi = lo.saturating_add(len);
+                let mut got = Vec::new();
+                p.decode_range(&codes, b, lo..hi, &mut got);
+                let want: Vec<u32> = ids.iter().copied().filter(|&i| i >= lo && i < hi).collect();
+                prop_assert_eq!(got, want);
+            }
+        }
+
+        /// A damaged or cut code decodes to something, without panicking or running away.
+        #[test]
+        fn damaged_codes_decode_without_panic(bins in bins(), flips in prop::collection::vec(any::<(usize, u8)>(), 0..8), cut in any::<usize>()) {
+            let (p, mut codes) = packed(&bins);
+            if !codes.is_empty() {
+                for (at, x) in flips {
+                    let n = codes.len();
+                    codes[at % n] ^= x;
+                }
+                codes.truncate(cut % (codes.len() + 1));
+            }
+            for b in 0..bins.len() + 2 {
+                let mut got = Vec::new();
+                p.decode(&codes, b, &mut got);
+                prop_assert!(got.len() <= p.entry_count());
+                p.decode_range(&codes, b, 10..1_000_000, &mut got);
+            }
+        }
+    }
+
+    #[test]
+    fn typical_gaps_take_about_two_bytes() {
+        // 2,000 ids a bin out of 30 million, as on a large map.
+        let mut state = 12345u64;
+        let mut bin: Vec<u32> = (0..2000)
+            .map(|_| {
+                state = state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+                ((state >> 33) % 30_000_000) as u32
+            })
+            .collect();
+        bin.sort_unstable();
+        let (p, codes) = packed(&[bin]);
+        let bytes = codes.len() + p.table_bytes();
+        assert!(bytes < 2000 * 21 / 10, "{bytes} bytes for 2,000 ids");
+    }
+
+    #[test]
+    fn a_table_that_does_not_fit_its_code_is_refused() {
+        let (mut p, codes) = packed(&[vec![1, 2, 3], vec![5; 300]]);
+        assert!(p.check(codes.len(), 6).is_ok());
+        assert!(p.check(codes.len(), 5).is_err(), "an id beyond the bases");
+        assert!(p.check(0, 6).is_err(), "blocks beyond the code");
+        p.bins[1].first_block = 0;
+        assert!(p.check(codes.len(), 6).is_err(), "overlapping bins");
+    }
+}
