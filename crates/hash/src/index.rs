@@ -7,7 +7,7 @@ use waferloc_features::Corner;
 use waferloc_quadtree::{Region, ZGrid};
 
 use crate::key::{corner_class, orientation_key, voting_sigma, wrap_quarter, BasisFrame, Binning, KeySpace};
-use crate::packed::PackedBins;
+use crate::packed::{BinsView, PackedBins, PlainBins};
 use crate::HashError;
 
 /// Bases whose orientation key is within 5° of ±45° are not stored: there the nearest layout
@@ -165,6 +165,9 @@ pub struct HashIndex {
     /// ([`HashIndex::codes`], [`HashIndex::set_codes`], [`HashIndex::set_shared_codes`]).
     #[serde(skip)]
     codes: Codes,
+    /// The same bins as plain words, for maps small enough ([`crate::packed::PLAIN_MAX_BYTES`]).
+    #[serde(skip)]
+    plain: Option<PlainBins>,
 }
 
 /// The bins' code held outside the index and only read: for instance the code section of a map
@@ -395,9 +398,9 @@ impl HashIndex {
             fill[bin as usize] += 1;
         });
         let (bins, codes) = PackedBins::pack(&bin_start, &entries)?;
-        drop(entries);
+        let plain = PlainBins::new_if_small(bin_start, entries);
         let codes = Codes::Owned(codes);
-        Ok(Self { config, keys, grid, points, orientations, bisectors, bases, basis_zkey, bins, codes })
+        Ok(Self { config, keys, grid, points, orientations, bisectors, bases, basis_zkey, bins, codes, plain })
     }
 
     /// Checks the invariants that voting relies on (for an index read from a file): every offset
@@ -450,20 +453,38 @@ impl HashIndex {
         self.codes.as_slice()
     }
 
-    /// Puts back the code of an index deserialized without it; [`HashIndex::check`] after.
+    /// Puts back the code of an index deserialized without it; [`HashIndex::check`], then
+    /// [`HashIndex::unpack_if_small`], after.
     pub fn set_codes(&mut self, codes: Vec<u8>) {
         self.codes = Codes::Owned(codes);
+        self.plain = None;
     }
 
     /// Like [`HashIndex::set_codes`], with the code held elsewhere and only read (a mapped file).
     pub fn set_shared_codes(&mut self, codes: SharedCodes) {
         self.codes = Codes::Shared(codes);
+        self.plain = None;
+    }
+
+    /// Decodes the bins into plain words as well when they fit
+    /// [`crate::packed::PLAIN_MAX_BYTES`] (votes then copy runs instead of decoding them), as
+    /// [`HashIndex::build`] does; larger maps keep only the code.
+    pub fn unpack_if_small(&mut self) {
+        self.plain = PlainBins::unpack_if_small(&self.bins, self.codes.as_slice());
+    }
+
+    /// What votes read.
+    fn view(&self) -> BinsView<'_> {
+        match &self.plain {
+            Some(p) => BinsView::Plain(p),
+            None => BinsView::Packed(&self.bins, self.codes.as_slice()),
+        }
     }
 
     /// The basis ids of bin `bin`, sorted (empty for an unknown bin).
     pub fn bin_entries(&self, bin: usize) -> Vec<u32> {
         let mut out = Vec::new();
-        self.bins.decode(self.codes(), bin, &mut out);
+        self.view().decode(bin, &mut out);
         out
     }
 
@@ -486,7 +507,7 @@ impl HashIndex {
     /// Bytes held, by part: `(entries, bases, points, bins)`.
     pub fn memory_bytes(&self) -> MemoryAccount {
         MemoryAccount {
-            entries: self.codes().len(),
+            entries: self.codes().len() + self.plain.as_ref().map_or(0, PlainBins::bytes),
             bases: self.bases.len() * (8 + 4),
             points: self.points.len() * (8 + 4 + 4),
             bins: self.bins.table_bytes(),
@@ -522,7 +543,7 @@ impl HashIndex {
         let dphi = cfg.orientation_tolerance_deg.to_radians();
         let reach = self.config.neighbourhood * frame.length;
         let mid = frame.midpoint();
-        let codes = self.codes();
+        let bins = self.view();
         let mut ids: Vec<u32> = Vec::with_capacity(1024);
         for (k, q) in eye.iter().enumerate() {
             if k == e1 || k == e2 {
@@ -540,10 +561,10 @@ impl HashIndex {
             stats.bins += self.keys.for_each_bin_near(w, r, phi, dphi, |bin| {
                 let bin = self.keys.with_class(bin, class);
                 match filter {
-                    None => self.bins.decode(codes, bin as usize, &mut ids),
+                    None => bins.decode(bin as usize, &mut ids),
                     Some(ranges) => {
                         for r in ranges {
-                            self.bins.decode_range(codes, bin as usize, r.clone(), &mut ids);
+                            bins.decode_range(bin as usize, r.clone(), &mut ids);
                         }
                     }
                 }
@@ -602,7 +623,8 @@ impl HashIndex {
 /// Where an index's bytes go.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct MemoryAccount {
-    /// Hash entries: the bins' Rice code (about 2 bytes an entry).
+    /// Hash entries: the bins' Rice code (about 2 bytes an entry), and for maps small enough
+    /// the same entries as plain words (4 bytes each).
     pub entries: usize,
     /// Bases (two feature ids and a Z key).
     pub bases: usize,

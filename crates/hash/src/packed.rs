@@ -308,6 +308,89 @@ impl PackedBins {
     }
 }
 
+/// Maps whose entries take at most this many bytes as 32-bit words also keep them unpacked
+/// ([`PlainBins`]): a vote then copies runs instead of decoding them, about a sixth faster on the
+/// standard map. Larger maps (the 10,000-tile map's would take 3.4 GB) vote from the code alone.
+pub const PLAIN_MAX_BYTES: usize = 1 << 30;
+
+/// Every bin's ids as plain words, bin after bin.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub(crate) struct PlainBins {
+    /// Entries before each bin, `bins + 1` of them.
+    start: Vec<u32>,
+    entries: Vec<u32>,
+}
+
+impl PlainBins {
+    /// The plain form of `entries` (bin `b` is `entries[start[b]..start[b + 1]]`), or `None`
+    /// when it would take more than [`PLAIN_MAX_BYTES`].
+    pub(crate) fn new_if_small(start: Vec<u32>, entries: Vec<u32>) -> Option<Self> {
+        (entries.len() * 4 <= PLAIN_MAX_BYTES).then_some(Self { start, entries })
+    }
+
+    /// The plain form of a packed table, or `None` when it would take more than
+    /// [`PLAIN_MAX_BYTES`].
+    pub(crate) fn unpack_if_small(packed: &PackedBins, codes: &[u8]) -> Option<Self> {
+        if packed.entry_count() * 4 > PLAIN_MAX_BYTES {
+            return None;
+        }
+        let mut me = Self { start: Vec::with_capacity(packed.len() + 1), entries: Vec::new() };
+        // Every id after a block's first takes a bit of the code at least: a table that claims
+        // more than its code can hold (a damaged file) does not reserve it.
+        me.entries.reserve(packed.entry_count().min(packed.blocks.len() + codes.len() * 8));
+        me.start.push(0);
+        for b in 0..packed.len() {
+            packed.decode(codes, b, &mut me.entries);
+            // A damaged code may decode short: offsets follow what was decoded.
+            me.start.push(me.entries.len() as u32);
+        }
+        Some(me)
+    }
+
+    /// Bytes held.
+    pub(crate) fn bytes(&self) -> usize {
+        4 * (self.start.len() + self.entries.len())
+    }
+
+    fn run(&self, b: usize) -> &[u32] {
+        match (self.start.get(b), self.start.get(b + 1)) {
+            (Some(&s), Some(&e)) => self.entries.get(s as usize..e as usize).unwrap_or_default(),
+            _ => &[],
+        }
+    }
+}
+
+/// The bins a vote reads: plain words where the map keeps them, else the code.
+#[derive(Clone, Copy)]
+pub(crate) enum BinsView<'a> {
+    /// Plain words.
+    Plain(&'a PlainBins),
+    /// The packed table and its code.
+    Packed(&'a PackedBins, &'a [u8]),
+}
+
+impl BinsView<'_> {
+    /// Appends bin `b`'s ids to `out`.
+    pub(crate) fn decode(&self, b: usize, out: &mut Vec<u32>) {
+        match self {
+            Self::Plain(p) => out.extend_from_slice(p.run(b)),
+            Self::Packed(p, codes) => p.decode(codes, b, out),
+        }
+    }
+
+    /// Appends bin `b`'s ids within `range` to `out`.
+    pub(crate) fn decode_range(&self, b: usize, range: std::ops::Range<u32>, out: &mut Vec<u32>) {
+        match self {
+            Self::Plain(p) => {
+                let run = p.run(b);
+                let (i, j) = (run.partition_point(|&id| id < range.start), run.partition_point(|&id| id < range.end));
+                out.extend_from_slice(&run[i..j.max(i)]);
+            }
+            Self::Packed(p, codes) => p.decode_range(codes, b, range, out),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -352,6 +435,22 @@ mod tests {
                 p.decode_range(&codes, b, lo..hi, &mut got);
                 let want: Vec<u32> = ids.iter().copied().filter(|&i| i >= lo && i < hi).collect();
                 prop_assert_eq!(got, want);
+            }
+        }
+
+        /// The plain form reads the same ids as the code, whole bins and ranges.
+        #[test]
+        fn plain_and_packed_views_agree(bins in bins(), lo in 0u32..50_000_000, len in 0u32..20_000_000) {
+            let (p, codes) = packed(&bins);
+            let plain = PlainBins::unpack_if_small(&p, &codes).unwrap();
+            let (a, b) = (BinsView::Packed(&p, &codes), BinsView::Plain(&plain));
+            for bin in 0..bins.len() + 1 {
+                let (mut x, mut y) = (Vec::new(), Vec::new());
+                a.decode(bin, &mut x);
+                b.decode(bin, &mut y);
+                a.decode_range(bin, lo..lo.saturating_add(len), &mut x);
+                b.decode_range(bin, lo..lo.saturating_add(len), &mut y);
+                prop_assert_eq!(x, y);
             }
         }
 

@@ -130,6 +130,11 @@ impl WaferMap {
         self.index.set_codes(codes);
     }
 
+    /// Keeps the index's bins as plain words too when they are small enough (after `check`).
+    pub(crate) fn unpack_if_small(&mut self) {
+        self.index.unpack_if_small();
+    }
+
     /// Puts back the index's code, staying where it is (a mapped map file).
     pub(crate) fn set_shared_codes(&mut self, codes: waferloc_hash::SharedCodes) {
         self.index.set_shared_codes(codes);

@@ -184,6 +184,7 @@ impl WaferMap {
         }
         put_codes(&mut map, span);
         map.check().map_err(decode)?;
+        map.unpack_if_small();
         Ok(map)
     }
 
