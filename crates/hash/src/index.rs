@@ -562,11 +562,7 @@ impl HashIndex {
                 let bin = self.keys.with_class(bin, class);
                 match filter {
                     None => bins.decode(bin as usize, &mut ids),
-                    Some(ranges) => {
-                        for r in ranges {
-                            bins.decode_range(bin as usize, r.clone(), &mut ids);
-                        }
-                    }
+                    Some(ranges) => bins.decode_ranges(bin as usize, ranges, &mut ids),
                 }
             }) as u64;
             // One vote per eye point per basis, however many of its bins the basis fills.

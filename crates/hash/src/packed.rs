@@ -169,6 +169,24 @@ fn best_k(gaps: &[u32]) -> u32 {
     (guess.saturating_sub(1)..=(guess + 1).min(31)).min_by_key(|&k| cost(k)).unwrap_or(guess.min(31))
 }
 
+/// Keeps of `out[start..]` (ascending) the ids that lie in one of `ranges` (ascending, disjoint).
+fn keep_in(out: &mut Vec<u32>, start: usize, ranges: &[std::ops::Range<u32>]) {
+    let Some(&first) = out.get(start) else { return };
+    let mut k = ranges.partition_point(|r| r.end <= first);
+    let mut kept = start;
+    for i in start..out.len() {
+        let id = out[i];
+        while k < ranges.len() && ranges[k].end <= id {
+            k += 1;
+        }
+        if k < ranges.len() && ranges[k].start <= id {
+            out[kept] = id;
+            kept += 1;
+        }
+    }
+    out.truncate(kept);
+}
+
 impl BinHead {
     fn count(&self) -> usize {
         (self.count_k >> 5) as usize
@@ -253,27 +271,26 @@ impl PackedBins {
         }
     }
 
-    /// Appends bin `b`'s ids within `range` to `out`: a binary search over the block heads, then
-    /// decoding from the block that may hold the range's first id.
-    pub(crate) fn decode_range(&self, codes: &[u8], b: usize, range: std::ops::Range<u32>, out: &mut Vec<u32>) {
+    /// Appends bin `b`'s ids that lie in any of `ranges` (ascending, disjoint) to `out`: a binary
+    /// search over the block heads per range, and each block that may hold ids of the ranges
+    /// decoded once, however many ranges it serves.
+    pub(crate) fn decode_ranges(&self, codes: &[u8], b: usize, ranges: &[std::ops::Range<u32>], out: &mut Vec<u32>) {
         let Some(bin) = self.bins.get(b) else { return };
         let (j0, n) = (bin.first_block as usize, bin.count());
         let heads = self.blocks.get(j0..j0 + n.div_ceil(BLOCK)).unwrap_or_default();
-        // The last block that starts below the range (ids may repeat across a block boundary).
-        let from = heads.partition_point(|h| h.id < range.start).saturating_sub(1);
-        let to = heads.partition_point(|h| h.id < range.end);
-        for i in from..to {
-            let start = out.len();
-            self.block(codes, bin, j0 + i, n - i * BLOCK, out);
-            let mut kept = start;
-            for i in start..out.len() {
-                let id = out[i];
-                if range.contains(&id) {
-                    out[kept] = id;
-                    kept += 1;
-                }
+        let mut next = 0;
+        for r in ranges {
+            // From the last block that starts below the range (ids may repeat across a block
+            // boundary) to the last that starts inside it; blocks decoded for an earlier range
+            // are not decoded again.
+            let from = heads.partition_point(|h| h.id < r.start).saturating_sub(1).max(next);
+            let to = heads.partition_point(|h| h.id < r.end);
+            for i in from..to {
+                let start = out.len();
+                self.block(codes, bin, j0 + i, n - i * BLOCK, out);
+                keep_in(out, start, ranges);
             }
-            out.truncate(kept);
+            next = next.max(to);
         }
     }
 
@@ -378,15 +395,17 @@ impl BinsView<'_> {
         }
     }
 
-    /// Appends bin `b`'s ids within `range` to `out`.
-    pub(crate) fn decode_range(&self, b: usize, range: std::ops::Range<u32>, out: &mut Vec<u32>) {
+    /// Appends bin `b`'s ids that lie in any of `ranges` (ascending, disjoint) to `out`.
+    pub(crate) fn decode_ranges(&self, b: usize, ranges: &[std::ops::Range<u32>], out: &mut Vec<u32>) {
         match self {
             Self::Plain(p) => {
                 let run = p.run(b);
-                let (i, j) = (run.partition_point(|&id| id < range.start), run.partition_point(|&id| id < range.end));
-                out.extend_from_slice(&run[i..j.max(i)]);
+                for r in ranges {
+                    let (i, j) = (run.partition_point(|&id| id < r.start), run.partition_point(|&id| id < r.end));
+                    out.extend_from_slice(&run[i..j.max(i)]);
+                }
             }
-            Self::Packed(p, codes) => p.decode_range(codes, b, range, out),
+            Self::Packed(p, codes) => p.decode_ranges(codes, b, ranges, out),
         }
     }
 }
@@ -430,10 +449,12 @@ mod tests {
                 let mut got = Vec::new();
                 p.decode(&codes, b, &mut got);
                 prop_assert_eq!(&got, ids);
+                // Two ranges with a gap, and a third one far off.
                 let hi = lo.saturating_add(len);
+                let ranges = [lo..hi, hi.saturating_add(len / 3)..hi.saturating_add(len), u32::MAX - 3..u32::MAX];
                 let mut got = Vec::new();
-                p.decode_range(&codes, b, lo..hi, &mut got);
-                let want: Vec<u32> = ids.iter().copied().filter(|&i| i >= lo && i < hi).collect();
+                p.decode_ranges(&codes, b, &ranges, &mut got);
+                let want: Vec<u32> = ids.iter().copied().filter(|i| ranges.iter().any(|r| r.contains(i))).collect();
                 prop_assert_eq!(got, want);
             }
         }
@@ -448,8 +469,9 @@ mod tests {
                 let (mut x, mut y) = (Vec::new(), Vec::new());
                 a.decode(bin, &mut x);
                 b.decode(bin, &mut y);
-                a.decode_range(bin, lo..lo.saturating_add(len), &mut x);
-                b.decode_range(bin, lo..lo.saturating_add(len), &mut y);
+                let ranges = [lo..lo.saturating_add(len), lo.saturating_add(len).saturating_add(7)..u32::MAX];
+                a.decode_ranges(bin, &ranges, &mut x);
+                b.decode_ranges(bin, &ranges, &mut y);
                 prop_assert_eq!(x, y);
             }
         }
@@ -469,7 +491,7 @@ mod tests {
                 let mut got = Vec::new();
                 p.decode(&codes, b, &mut got);
                 prop_assert!(got.len() <= p.entry_count());
-                p.decode_range(&codes, b, 10..1_000_000, &mut got);
+                p.decode_ranges(&codes, b, &[10..1_000_000, 2_000_000..3_000_000], &mut got);
             }
         }
     }
