@@ -481,13 +481,6 @@ impl HashIndex {
         }
     }
 
-    /// The basis ids of bin `bin`, sorted (empty for an unknown bin).
-    pub fn bin_entries(&self, bin: usize) -> Vec<u32> {
-        let mut out = Vec::new();
-        self.view().decode(bin, &mut out);
-        out
-    }
-
     /// Number of entries.
     pub fn entry_count(&self) -> usize {
         self.bins.entry_count()

@@ -210,22 +210,24 @@ impl PackedBins {
             if ids.len() >= MAX_BIN_ENTRIES as usize {
                 return Err(HashError::TooManyFeatures(entries.len()));
             }
+            // The gaps within each block: BLOCK − 1 of them for every block but the last.
             gaps.clear();
             gaps.extend(ids.chunks(BLOCK).flat_map(|block| block.windows(2).map(|w| w[1].wrapping_sub(w[0]))));
             let k = best_k(&gaps);
             let first_block = me.blocks.len() as u32;
-            for block in ids.chunks(BLOCK) {
+            for (i, block) in ids.chunks(BLOCK).enumerate() {
                 if out.bytes.len() >= u32::MAX as usize {
                     return Err(HashError::TooManyFeatures(entries.len()));
                 }
                 me.blocks.push(BlockHead { id: block[0], offset: out.bytes.len() as u32 });
+                let block_gaps = &gaps[i * (BLOCK - 1)..i * (BLOCK - 1) + block.len() - 1];
                 // The low bits of every gap, then their unary parts: two streams, so that
                 // decoding reads the low bits at fixed places, apart from the unary chain.
-                for w in block.windows(2) {
-                    out.put(w[1].wrapping_sub(w[0]) as u64, k);
+                for &gap in block_gaps {
+                    out.put(gap as u64, k);
                 }
-                for w in block.windows(2) {
-                    out.zeros((w[1].wrapping_sub(w[0]) >> k) as u64);
+                for &gap in block_gaps {
+                    out.zeros((gap >> k) as u64);
                     out.put(1, 1);
                 }
                 out.align();

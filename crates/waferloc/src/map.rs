@@ -125,19 +125,9 @@ impl WaferMap {
         Ok(Self { width, height, pixel_size_um, config: config.clone(), features, index, tree, source: None })
     }
 
-    /// Puts back the index's code, which a map file stores apart.
-    pub(crate) fn set_codes(&mut self, codes: Vec<u8>) {
-        self.index.set_codes(codes);
-    }
-
-    /// Keeps the index's bins as plain words too when they are small enough (after `check`).
-    pub(crate) fn unpack_if_small(&mut self) {
-        self.index.unpack_if_small();
-    }
-
-    /// Puts back the index's code, staying where it is (a mapped map file).
-    pub(crate) fn set_shared_codes(&mut self, codes: waferloc_hash::SharedCodes) {
-        self.index.set_shared_codes(codes);
+    /// The index, for the map file to put back the code it stores apart.
+    pub(crate) fn index_mut(&mut self) -> &mut HashIndex {
+        &mut self.index
     }
 
     /// Checks the invariants localization relies on (for a map read from a file).

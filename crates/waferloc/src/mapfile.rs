@@ -20,6 +20,8 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use waferloc_hash::HashIndex;
+
 use crate::map::WaferMap;
 
 /// The first eight bytes of every map file.
@@ -107,11 +109,6 @@ fn header(len: u64, crc: u32) -> [u8; HEADER] {
     h
 }
 
-/// Where a map file's code lies: from `offset` to the end of its bytes (checked).
-struct CodeSpan {
-    offset: usize,
-}
-
 impl WaferMap {
     /// The map's description: everything but the index's code, bincode through serde.
     fn description(&self) -> Result<Vec<u8>, MapFileError> {
@@ -134,9 +131,10 @@ impl WaferMap {
         Ok(())
     }
 
-    /// Reads a whole map file held in `bytes`; `path` names it in errors. The index's code is
-    /// handed to `put_codes` with its place in `bytes`, once the checksum has passed.
-    fn parse(bytes: &[u8], path: &Path, put_codes: impl FnOnce(&mut WaferMap, CodeSpan)) -> Result<Self, MapFileError> {
+    /// Reads a whole map file held in `bytes`; `path` names it in errors. Once the checksum has
+    /// passed, `put_codes` is handed the index and the offset in `bytes` where its code
+    /// starts (it runs to the end of `bytes`).
+    fn parse(bytes: &[u8], path: &Path, put_codes: impl FnOnce(&mut HashIndex, usize)) -> Result<Self, MapFileError> {
         let path_buf = || path.to_path_buf();
         let decode = |message: String| MapFileError::Decode { path: path_buf(), message };
         let total = bytes.len() as u64;
@@ -170,7 +168,6 @@ impl WaferMap {
         }
         // Every offset below is within `bytes`, checked above.
         let described = HEADER + 8 + meta_len as usize;
-        let span = CodeSpan { offset: described };
         let crc =
             checksum(&bytes[HEADER..], 64 << 20).map_err(|source| MapFileError::Io { path: path_buf(), source })?;
         if crc.finalize() != word(20..24) as u32 {
@@ -182,9 +179,9 @@ impl WaferMap {
         if used != description.len() {
             return Err(decode(format!("{} trailing bytes", description.len() - used)));
         }
-        put_codes(&mut map, span);
+        put_codes(map.index_mut(), described);
         map.check().map_err(decode)?;
-        map.unpack_if_small();
+        map.index_mut().unpack_if_small();
         Ok(map)
     }
 
@@ -198,7 +195,7 @@ impl WaferMap {
     /// A map from map-file bytes (its index's code copied out of them); `path` only names the
     /// source in errors.
     pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self, MapFileError> {
-        Self::parse(bytes, path, |map, span| map.set_codes(bytes.get(span.offset..).unwrap_or_default().to_vec()))
+        Self::parse(bytes, path, |index, offset| index.set_codes(bytes.get(offset..).unwrap_or_default().to_vec()))
     }
 
     /// Writes the map file: to a new file beside `path`, renamed over it when complete, so that
@@ -235,8 +232,8 @@ impl WaferMap {
             return Self::from_bytes(&fs::read(path).map_err(io)?, path);
         }
         let mapped = Arc::new(map_read_only(&file).map_err(io)?);
-        Self::parse(&mapped[..], path, |map, span| {
-            map.set_shared_codes(Arc::new(MappedCode { file: mapped.clone(), offset: span.offset }));
+        Self::parse(&mapped[..], path, |index, offset| {
+            index.set_shared_codes(Arc::new(MappedCode { file: mapped.clone(), offset }));
         })
     }
 }
