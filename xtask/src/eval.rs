@@ -32,12 +32,18 @@ pub struct EvalOptions {
     pub variation: VariationConfig,
     /// Candidates screened per vote before verification (0: none; [`LocalizerConfig`]).
     pub screen: usize,
+    /// Poses pooled across bases verified after each basis (0: none; [`LocalizerConfig`]).
+    pub pool: usize,
 }
 
 impl EvalOptions {
     /// The localizer's configuration: the defaults, with the screening asked for.
     pub fn localizer_config(&self) -> LocalizerConfig {
-        LocalizerConfig { screened_candidates: self.screen, ..LocalizerConfig::default() }
+        LocalizerConfig {
+            screened_candidates: self.screen,
+            pooled_verifications: self.pool,
+            ..LocalizerConfig::default()
+        }
     }
 }
 
@@ -254,7 +260,11 @@ pub fn run(root: &Path, opts: &EvalOptions) -> Result<()> {
     let main = &by_bases[k0 - 1];
     for r in records.iter().filter(|r| r.outcomes[k0 - 1].0 == Outcome::FalseAlarm) {
         if let Some(f) = r.trace.answers[k0 - 1].found() {
-            eprintln!("false alarm {} ({}, present {}): {} inliers, rms {:.2} px, log10 false alarms {:.1}, scale {:.3}, angle {:.1}", r.truth.id, r.truth.class.name(), r.truth.present, f.inliers, f.rms_px, f.false_alarm_log10, f.scale, f.angle_deg);
+            let truth = truth_centre(&r.truth, wafer.config().eye_size).map_or(String::from("off the map"), |c| {
+                let d = [f.center[0] - c[0], f.center[1] - c[1]];
+                format!("({:.1}, {:.1}) px from the truth", d[0], d[1])
+            });
+            eprintln!("false alarm {} ({}, present {}): {} inliers, rms {:.2} px, log10 false alarms {:.1}, scale {:.3}, angle {:.1}, {truth}", r.truth.id, r.truth.class.name(), r.truth.present, f.inliers, f.rms_px, f.false_alarm_log10, f.scale, f.angle_deg);
         }
     }
     // Errors of the hits at the default bases.
@@ -281,7 +291,7 @@ pub fn run(root: &Path, opts: &EvalOptions) -> Result<()> {
     let mut md = String::new();
     md.push_str(&format!(
         "# waferloc evaluation\n\nCommand: `cargo xtask eval --seed {} --eyes {}{}` ({}). Map {} × {} px, {} eye-points (full variation mix, {:.0} % off the map), default {} bases.\n\n",
-        opts.seed, opts.eyes, if opts.screen > 0 { format!(" --screen {}", opts.screen) } else { String::new() }, report::today(), opts.map_size.0, opts.map_size.1, opts.eyes, 100.0 * synth.negative_fraction, k0
+        opts.seed, opts.eyes, [("--screen", opts.screen), ("--pool", opts.pool)].iter().filter(|(_, v)| *v > 0).map(|(f, v)| format!(" {f} {v}")).collect::<String>(), report::today(), opts.map_size.0, opts.map_size.1, opts.eyes, 100.0 * synth.negative_fraction, k0
     ));
     md.push_str(&format!(
         "Map: {features} features, {} bases, {} entries, {} bins; index {:.1} MiB = {:.0} B per map feature (entries {:.1} MiB, bases {:.1} MiB, points {:.1} MiB, bins {:.1} MiB); built in {:.1} s. Main pass {:.1} s on {} threads.\n\n",

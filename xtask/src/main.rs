@@ -63,8 +63,9 @@ enum Task {
         /// Map size in px, `W,H`.
         #[arg(long, default_value = "4096,4096", value_parser = parse_size)]
         map_size: (u32, u32),
-        /// Eye-points of each side study (plain bins, each variation alone); 0 skips them.
-        #[arg(long, default_value_t = 750)]
+        /// Eye-points of each side study (plain bins, each variation alone); 0 skips them. 500 keeps
+        /// the whole standard run within 5 minutes on this 2-core machine.
+        #[arg(long, default_value_t = 500)]
         side_eyes: u64,
         /// Eye-points timed one by one on one thread (default 500; with --baseline ngc, 30 per case;
         /// with --incremental, 100; with --track, 100 timed absolutely beside the scan).
@@ -100,6 +101,10 @@ enum Task {
         /// localizer's `screened_candidates`; 0, the default, verifies in vote order).
         #[arg(long, default_value_t = 0)]
         screen: usize,
+        /// After each basis, verify this many of the poses that several bases' candidates agree
+        /// on (the localizer's `pooled_verifications`; 0, the default, verifies none).
+        #[arg(long, default_value_t = 0)]
+        pool: usize,
         /// With --incremental or --track: read the map from this file (built from the same seed
         /// and --map-size), or build it and write it there when the file does not exist yet.
         #[arg(long)]
@@ -195,8 +200,18 @@ fn main() -> Result<()> {
             ngc::run(&project_root(), seed, map_size, eyes.unwrap_or(300), timing_eyes.unwrap_or(30))
         }
         Task::Eval { map_file: Some(_), .. } => bail!("--map-file goes with --incremental or --track"),
-        Task::Eval { seed, map_size, diagnose: Some(n), variation, screen, .. } => eval::diagnose(
-            &eval::EvalOptions { seed, eyes: 0, map_size, side_eyes: 0, timing_eyes: 0, gate: None, variation, screen },
+        Task::Eval { seed, map_size, diagnose: Some(n), variation, screen, pool, .. } => eval::diagnose(
+            &eval::EvalOptions {
+                seed,
+                eyes: 0,
+                map_size,
+                side_eyes: 0,
+                timing_eyes: 0,
+                gate: None,
+                variation,
+                screen,
+                pool,
+            },
             n,
         ),
         Task::Eval {
@@ -210,6 +225,7 @@ fn main() -> Result<()> {
             negatives: None,
             variation,
             screen,
+            pool,
             ..
         } => {
             let opts = if quick {
@@ -226,6 +242,7 @@ fn main() -> Result<()> {
                     }),
                     variation: waferloc_synth::VariationConfig::full(),
                     screen,
+                    pool,
                 }
             } else {
                 eval::EvalOptions {
@@ -237,6 +254,7 @@ fn main() -> Result<()> {
                     gate: None,
                     variation,
                     screen,
+                    pool,
                 }
             };
             eval::run(&project_root(), &opts)

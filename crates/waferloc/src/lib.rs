@@ -28,6 +28,8 @@ mod image_io;
 mod localize;
 mod map;
 mod mapfile;
+mod pool;
+mod shifts;
 mod tiles;
 
 pub use image_io::{decode_image, read_image, read_image_limited, ImageError, DEFAULT_MAX_DECODE_BYTES};

@@ -10,6 +10,8 @@ use waferloc_verify::{
 };
 
 use crate::map::WaferMap;
+use crate::pool::{PoolEntry, PosePool};
+use crate::shifts::{frequent_displacements, recurring_shifts, PointGrid, REPEAT_PX};
 use crate::Error;
 
 /// How the localizer works. Defaults are the tuned ones of the standard benchmark.
@@ -43,6 +45,14 @@ pub struct LocalizerConfig {
     /// Default 0: candidates in vote order.
     #[serde(default)]
     pub screened_candidates: usize,
+    /// Pose pooling: each vote's best `pooled_candidates` (by votes) are kept with the pose they
+    /// imply, and after each basis the `pooled_verifications` poses that the most bases agree on
+    /// (at least two, by their summed votes) are verified too. 0 verifications: off.
+    #[serde(default)]
+    pub pooled_candidates: usize,
+    /// See `pooled_candidates`.
+    #[serde(default)]
+    pub pooled_verifications: usize,
     /// Stop early once a pose has been accepted with log10 false alarms at most this
     /// (and at least two bases have been tried). Default −60.
     pub early_stop_log10: f64,
@@ -61,6 +71,8 @@ impl Default for LocalizerConfig {
             distinct_px: 3.0,
             early_stop_log10: -60.0,
             screened_candidates: 0,
+            pooled_candidates: 1000,
+            pooled_verifications: 0,
         }
     }
 }
@@ -389,8 +401,15 @@ impl<'m> Localizer<'m> {
         let filter = region.map(|r| self.map.index().region_filter(&r.grown(reach)));
         let screening = cfg.screened_candidates > 0;
         let coverage = screening.then(|| Coverage::new(&eye_features, cfg.verify.search_tolerance_px));
-        let vote_cfg =
-            VoteConfig { max_candidates: cfg.vote.max_candidates.max(cfg.screened_candidates), ..cfg.vote.clone() };
+        let pooling = if cfg.pooled_verifications > 0 { cfg.pooled_candidates } else { 0 };
+        let vote_cfg = VoteConfig {
+            max_candidates: cfg.vote.max_candidates.max(cfg.screened_candidates).max(pooling),
+            ..cfg.vote.clone()
+        };
+        // Candidates per vote that may be verified (the rest only feed the pool).
+        let vote_limit = cfg.vote.max_candidates.max(cfg.screened_candidates);
+        let mut pool = PosePool::default();
+        let mut tried: Vec<[f64; 2]> = Vec::new();
         let mut scored: Vec<Scored> = Vec::new();
         let mut votes: Vec<Vote> = Vec::new();
         let mut pending: Vec<Pending> = Vec::new();
@@ -402,12 +421,7 @@ impl<'m> Localizer<'m> {
                 self.map.index().vote(&corners, order, filter.as_deref(), &vote_cfg, &mut trace.stats, &mut votes);
                 any_candidate |= !votes.is_empty();
                 let top = votes.first().map_or(0, |v| v.votes);
-                for v in &votes {
-                    // Without screening, candidates far behind this basis's best are rarely
-                    // right; they cost a verification each.
-                    if !screening && 2 * v.votes < top {
-                        continue;
-                    }
+                for (rank, v) in votes.iter().enumerate() {
                     let Some((m1, m2)) = self.map.index().basis_points(v.basis) else { continue };
                     let (c1, c2) = (&corners[order.0], &corners[order.1]);
                     let Some(initial) =
@@ -425,6 +439,14 @@ impl<'m> Localizer<'m> {
                         continue;
                     }
                     let center = initial.apply(eye_center(field));
+                    if cfg.pooled_verifications > 0 {
+                        pool.push(PoolEntry { basis_rank: k, votes: v.votes, initial, center, map_basis: v.basis });
+                    }
+                    // Without screening, candidates far behind this basis's best are rarely
+                    // right; they cost a verification each.
+                    if rank >= vote_limit || (!screening && 2 * v.votes < top) {
+                        continue;
+                    }
                     // A basis's pose is only as good as its two points: a few px at the centre.
                     if scored.iter().any(|s| dist(s.center, center) <= SAME_POSE_PX) {
                         continue; // Already verified this pose.
@@ -456,34 +478,25 @@ impl<'m> Localizer<'m> {
                     if scored.iter().any(|s| dist(s.center, c.center) <= SAME_POSE_PX) {
                         continue; // Verified by an earlier candidate of this vote.
                     }
-                    let (map_pts, map_dirs) = self.map.points_near(&c.initial, field);
                     trace.verifications += 1;
-                    let seed = (k as u64) << 32 | c.basis as u64;
-                    let map_side = MapPoints { points: &map_pts, directions: &map_dirs };
-                    if let Some(h) = verify(&eye_features, map_side, &c.initial, &cfg.verify, seed) {
-                        let center = h.transform.apply(eye_center(field));
-                        // A pose at a scale the map does not serve is no answer.
-                        let s = h.transform.scale();
-                        if s < s_lo * 0.98 || s > s_hi * 1.02 {
-                            continue;
-                        }
-                        if region.is_some_and(|r| !r.grown(cfg.distinct_px).contains(center)) {
-                            continue;
-                        }
-                        if !prior.admits(&h.transform, 0.0, 0.0) {
-                            continue;
-                        }
-                        if scored.iter().any(|s| dist(s.center, center) <= cfg.distinct_px) {
-                            continue;
-                        }
-                        let matches = h
-                            .inliers
-                            .iter()
-                            .map(|&(e, m)| (eye_features.points()[e as usize], map_pts[m as usize]))
-                            .collect();
-                        scored.push(Scored { hypothesis: h, center, matches, chance_log10: None, repeats: None });
-                    }
+                    tried.push(c.center);
+                    self.verify_candidate(c, k, &eye_features, prior, &mut scored);
                 }
+            }
+            // Poses that several bases point at, however low each vote ranks them.
+            let mut pooled = 0;
+            for (_, e) in pool.agreed(2) {
+                if pooled == cfg.pooled_verifications {
+                    break;
+                }
+                if tried.iter().any(|&c| dist(c, e.center) <= SAME_POSE_PX) {
+                    continue;
+                }
+                pooled += 1;
+                trace.verifications += 1;
+                tried.push(e.center);
+                let c = Pending { initial: e.initial, center: e.center, hits: 0, basis: e.map_basis };
+                self.verify_candidate(&c, k, &eye_features, prior, &mut scored);
             }
             let answer = self.decide(&mut scored, trace.verifications, any_candidate, &eye_features);
             // Stop early only on a pose that explains most of the eye-point: a shifted copy of
@@ -503,9 +516,44 @@ impl<'m> Localizer<'m> {
         Ok(trace)
     }
 
+    /// Verifies one candidate and keeps its pose in `scored` when it holds: at a scale the map
+    /// serves, inside the prior, and distinct from the poses already kept.
+    fn verify_candidate(
+        &self,
+        c: &Pending,
+        basis_rank: usize,
+        eye: &EyeFeatures,
+        prior: &Prior,
+        scored: &mut Vec<Scored>,
+    ) {
+        let cfg = &self.config;
+        let field = eye.field();
+        let [s_lo, s_hi] = self.map.index().config().scale_range;
+        let (map_pts, map_dirs) = self.map.points_near(&c.initial, field);
+        let seed = (basis_rank as u64) << 32 | c.basis as u64;
+        let map_side = MapPoints { points: &map_pts, directions: &map_dirs };
+        let Some(h) = verify(eye, map_side, &c.initial, &cfg.verify, seed) else { return };
+        let center = h.transform.apply(eye_center(field));
+        // A pose at a scale the map does not serve is no answer.
+        let s = h.transform.scale();
+        if s < s_lo * 0.98 || s > s_hi * 1.02 {
+            return;
+        }
+        if prior.region.is_some_and(|r| !r.grown(cfg.distinct_px).contains(center)) {
+            return;
+        }
+        if !prior.admits(&h.transform, 0.0, 0.0) {
+            return;
+        }
+        if scored.iter().any(|s| dist(s.center, center) <= cfg.distinct_px) {
+            return;
+        }
+        let matches = h.inliers.iter().map(|&(e, m)| (eye.points()[e as usize], map_pts[m as usize])).collect();
+        scored.push(Scored { hypothesis: h, center, matches, chance_log10: None, repeats: None });
+    }
+
     /// Poses that explain the eye-point as well as `best` does but elsewhere: the best pose
-    /// shifted by the map's own most frequent displacement vectors (its lattice, where the
-    /// structure repeats), and turned by 180° about the point where the eye-point's features and
+    /// shifted where the map repeats what it shows (a lattice, or a block placed twice), and turned by 180° about the point where the eye-point's features and
     /// the map's meet most often in the middle (Manhattan rectangles match themselves turned half
     /// a circle), each re-verified. Empty when neither explains the eye-point as well.
     fn repeats(&self, best: &Scored, eye: &EyeFeatures) -> Vec<[f64; 4]> {
@@ -564,44 +612,45 @@ impl<'m> Localizer<'m> {
         out
     }
 
-    /// The lattice part of [`Localizer::repeats`]; `pts` are the map points under the best pose.
+    /// The lattice part of [`Localizer::repeats`]: the best pose shifted by displacements under
+    /// which the map repeats what the eye-point shows, re-verified; a repeat explains ≥
+    /// `ambiguity_ratio` as many eye features as the best pose (or more: then the best pose was
+    /// the wrong copy). Two sources of shifts: the most frequent displacements between the map
+    /// points under the best pose (`pts`), verified as they are; and the displacements from its
+    /// inliers' map points to the map points around them, kept when at least half of those
+    /// inliers have a map point again at the shifted place — an array whose motif nearly repeats
+    /// within its cell matches itself at a fraction of its pitch, which no displacement among
+    /// the field's own points shows.
     fn lattice_repeats(&self, best: &Scored, pts: &[[f64; 2]], eye: &EyeFeatures) -> Vec<[f64; 4]> {
         let cfg = &self.config;
         let field = eye.field();
         let t = best.hypothesis.transform;
         let reach = 0.6 * t.scale() * field.0.min(field.1) as f64;
-        let mut hist: std::collections::HashMap<(i64, i64), usize> = std::collections::HashMap::new();
-        for (i, p) in pts.iter().enumerate() {
-            for q in &pts[i + 1..] {
-                let d = [q[0] - p[0], q[1] - p[1]];
-                let n = (d[0] * d[0] + d[1] * d[1]).sqrt();
-                if n < 4.0 || n > reach {
-                    continue;
-                }
-                // Count d and −d alike.
-                let key = if d[1] > 0.0 || (d[1] == 0.0 && d[0] > 0.0) { d } else { [-d[0], -d[1]] };
-                *hist.entry(((key[0] / 2.0).round() as i64, (key[1] / 2.0).round() as i64)).or_default() += 1;
+        let n_best = best.hypothesis.inliers.len();
+        // A copy may lie up to a field away, where the map repeats a block rather than a cell.
+        let far = t.scale() * field.0.min(field.1) as f64;
+        let floor = (LATTICE_FLOOR * n_best as f64).max(cfg.verify.min_inliers as f64) as usize;
+        let mut shifts: Vec<[f64; 2]> =
+            frequent_displacements(pts, reach, floor, FIELD_SHIFTS).into_iter().flat_map(both_signs).collect();
+        let inliers: Vec<[f64; 2]> = best.matches.iter().map(|&(_, m)| m).collect();
+        let around = PointGrid::new(self.map.points_around(&t, field, far));
+        for (d, recur) in recurring_shifts(&inliers, &around, far, cfg.distinct_px, 0.8 * LATTICE_SCREEN, INLIER_SHIFTS)
+        {
+            if recur as f64 >= LATTICE_SCREEN * inliers.len() as f64 && shifts.iter().all(|&s| dist(s, d) > REPEAT_PX) {
+                shifts.push(d);
             }
         }
-        let mut top: Vec<((i64, i64), usize)> = hist.into_iter().collect();
-        top.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
-        let floor = (0.25 * best.hypothesis.inliers.len() as f64).max(cfg.verify.min_inliers as f64) as usize;
         let mut out = Vec::new();
-        for ((dx, dy), count) in top.into_iter().take(3) {
-            if count < floor {
-                break;
-            }
-            for sign in [1.0, -1.0] {
-                let shifted = Similarity { tx: t.tx + sign * 2.0 * dx as f64, ty: t.ty + sign * 2.0 * dy as f64, ..t };
-                let (sp, sd) = self.map.points_near(&shifted, field);
-                let side = MapPoints { points: &sp, directions: &sd };
-                if let Some(h) = verify(eye, side, &shifted, &cfg.verify, 7) {
-                    let c = h.transform.apply(eye_center(field));
-                    if dist(c, best.center) > cfg.distinct_px
-                        && h.inliers.len() as f64 >= cfg.ambiguity_ratio * best.hypothesis.inliers.len() as f64
-                    {
-                        out.push(h.transform.to_array());
-                    }
+        for d in shifts {
+            let shifted = Similarity { tx: t.tx + d[0], ty: t.ty + d[1], ..t };
+            let (sp, sd) = self.map.points_near(&shifted, field);
+            let side = MapPoints { points: &sp, directions: &sd };
+            if let Some(h) = verify(eye, side, &shifted, &cfg.verify, 7) {
+                let c = h.transform.apply(eye_center(field));
+                if dist(c, best.center) > cfg.distinct_px
+                    && h.inliers.len() as f64 >= cfg.ambiguity_ratio * n_best as f64
+                {
+                    out.push(h.transform.to_array());
                 }
             }
         }
@@ -717,11 +766,25 @@ impl<'m> Localizer<'m> {
 const PRIOR_SLACK_DEG: f64 = 3.0;
 const PRIOR_SLACK_SCALE: f64 = 0.04;
 
+/// Lattice shifts: the most frequent displacements between all map points under the best pose
+/// tried, at most …
+const FIELD_SHIFTS: usize = 3;
+/// … each shared by at least this fraction as many point pairs as the best pose has inliers; and
+/// of the displacements from its inliers' map points to the map around them, at most …
+const INLIER_SHIFTS: usize = 6;
+/// … each verified only when this fraction of the inliers' map points recur under it.
+const LATTICE_FLOOR: f64 = 0.25;
+const LATTICE_SCREEN: f64 = 0.5;
+
 /// Screened candidates with fewer hits than this fraction of the best one's are not verified.
 const SCREEN_FRACTION: f64 = 0.85;
 
 /// Poses whose centres lie this close are taken as the same when a basis points at them, px.
 const SAME_POSE_PX: f64 = 8.0;
+
+fn both_signs(d: [f64; 2]) -> [[f64; 2]; 2] {
+    [d, [-d[0], -d[1]]]
+}
 
 fn eye_center(field: (u32, u32)) -> [f64; 2] {
     [(field.0 as f64 - 1.0) / 2.0, (field.1 as f64 - 1.0) / 2.0]

@@ -198,6 +198,12 @@ impl WaferMap {
             .unzip()
     }
 
+    /// Map feature positions under the footprint of a `field` placed by `eye_to_map`, grown by
+    /// `margin` map px on every side.
+    pub(crate) fn points_around(&self, eye_to_map: &Similarity, field: (u32, u32), margin: f64) -> Vec<[f64; 2]> {
+        self.tree.query(&footprint(eye_to_map, field).grown(margin)).map(|(p, _)| *p).collect()
+    }
+
     /// How many of the map features [`WaferMap::points_near`] would return satisfy `test` (given
     /// the feature's position, map px), without copying them.
     pub fn count_near(

@@ -204,3 +204,48 @@ fn a_field_symmetric_under_a_half_turn_is_ambiguous() {
     assert!(candidates.iter().any(|t| angle(t).abs() < 1.0), "{candidates:?}");
     assert!(candidates.iter().any(|t| (angle(t).abs() - 180.0).abs() < 1.0), "{candidates:?}");
 }
+
+#[test]
+fn a_view_of_a_block_the_map_repeats_is_never_found_at_one_copy() {
+    // A 200-px block of random rectangles placed five times side by side: every 256-px view
+    // of the row matches the map again 200 px to either side.
+    let (w, h, pitch) = (1000u32, 512u32, 200u32);
+    let mut px = vec![40f32; (w * h) as usize];
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    let mut next = |n: u32| {
+        state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((state >> 33) % n as u64) as u32
+    };
+    for _ in 0..45 {
+        let (x0, y0) = (next(pitch - 30), next(h - 40));
+        let (x1, y1) = (x0 + 6 + next(24), y0 + 6 + next(34));
+        for copy in 0..w / pitch {
+            for y in y0..y1 {
+                for x in x0..x1 {
+                    px[(y * w + x + copy * pitch) as usize] = 200.0;
+                }
+            }
+        }
+    }
+    let image = GrayImage::new(w, h, px).unwrap();
+    let map = WaferMap::from_source(w, h, 0.5, &MapConfig::default(), |x, y, tw, th| {
+        let mut out = Vec::with_capacity((tw * th) as usize);
+        for yy in y..y + th {
+            out.extend_from_slice(&image.pixels()[(yy * w + x) as usize..(yy * w + x + tw) as usize]);
+        }
+        GrayImage::new(tw, th, out)
+    })
+    .unwrap();
+    let localizer = Localizer::new(&map, LocalizerConfig::default()).unwrap();
+    for x0 in [300u32, 410] {
+        let mut view = Vec::with_capacity(256 * 256);
+        for y in 128..384u32 {
+            view.extend_from_slice(&image.pixels()[(y * w + x0) as usize..(y * w + x0 + 256) as usize]);
+        }
+        let answer = localizer.localize(&GrayImage::new(256, 256, view).unwrap()).unwrap();
+        assert!(answer.found().is_none(), "view at x = {x0} found at one copy: {answer:?}");
+        if let Localization::Ambiguous { candidates } = &answer {
+            assert!(candidates.len() >= 2, "{candidates:?}");
+        }
+    }
+}

@@ -1,0 +1,232 @@
+//! Displacements under which the map repeats itself near a pose: where a view of repeated
+//! structure (an array, a row of pads, a block placed twice) matches the map again.
+
+/// Two map points this close are the same point, map px.
+pub(crate) const REPEAT_PX: f64 = 1.0;
+
+/// Points in square cells of [`BIN_PX`], for "is there a point near here?" look-ups.
+pub(crate) struct PointGrid {
+    points: Vec<[f64; 2]>,
+    cells: std::collections::HashMap<(i64, i64), Vec<u32>>,
+}
+
+impl PointGrid {
+    /// `points`, in cells.
+    pub fn new(points: Vec<[f64; 2]>) -> Self {
+        let mut cells: std::collections::HashMap<(i64, i64), Vec<u32>> = std::collections::HashMap::new();
+        for (i, &p) in points.iter().enumerate() {
+            cells.entry(Self::key(p)).or_default().push(i as u32);
+        }
+        Self { points, cells }
+    }
+
+    fn key(p: [f64; 2]) -> (i64, i64) {
+        ((p[0] / BIN_PX).floor() as i64, (p[1] / BIN_PX).floor() as i64)
+    }
+
+    /// The point nearest `p` within `radius` (at most [`BIN_PX`], the cell size), if any.
+    pub fn nearest_within(&self, p: [f64; 2], radius: f64) -> Option<[f64; 2]> {
+        debug_assert!(radius <= BIN_PX);
+        let (cx, cy) = Self::key(p);
+        let mut best: Option<([f64; 2], f64)> = None;
+        for x in cx - 1..=cx + 1 {
+            for y in cy - 1..=cy + 1 {
+                for &i in self.cells.get(&(x, y)).map_or(&[][..], |v| &v[..]) {
+                    let q = self.points[i as usize];
+                    let d2 = (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2);
+                    if d2 <= radius * radius && best.is_none_or(|(_, b)| d2 < b) {
+                        best = Some((q, d2));
+                    }
+                }
+            }
+        }
+        best.map(|(q, _)| q)
+    }
+
+    /// All the points.
+    pub fn points(&self) -> &[[f64; 2]] {
+        &self.points
+    }
+}
+
+/// A histogram bin: its pairs and the sum of their displacements.
+type Bin = (usize, [f64; 2]);
+
+/// The `n` displacements between pairs of `points` (longer than 4 px, shorter than `reach`; d
+/// and −d alike) that recur most often, at least `floor` times each, most frequent first: counted
+/// in 2-px bins, each the mean of its pairs.
+pub(crate) fn frequent_displacements(points: &[[f64; 2]], reach: f64, floor: usize, n: usize) -> Vec<[f64; 2]> {
+    let mut hist: std::collections::HashMap<(i64, i64), Bin> = std::collections::HashMap::new();
+    for (i, p) in points.iter().enumerate() {
+        for q in &points[i + 1..] {
+            let d = [q[0] - p[0], q[1] - p[1]];
+            let len = (d[0] * d[0] + d[1] * d[1]).sqrt();
+            if len < 4.0 || len > reach {
+                continue;
+            }
+            let d = if d[1] > 0.0 || (d[1] == 0.0 && d[0] > 0.0) { d } else { [-d[0], -d[1]] };
+            let bin = hist.entry(((d[0] / 2.0).round() as i64, (d[1] / 2.0).round() as i64)).or_default();
+            bin.0 += 1;
+            bin.1 = [bin.1[0] + d[0], bin.1[1] + d[1]];
+        }
+    }
+    let mut top: Vec<((i64, i64), Bin)> = hist.into_iter().filter(|(_, (c, _))| *c >= floor).collect();
+    top.sort_by(|a, b| b.1 .0.cmp(&a.1 .0).then(a.0.cmp(&b.0)));
+    top.into_iter().take(n).map(|(_, (c, sum))| [sum[0] / c as f64, sum[1] / c as f64]).collect()
+}
+
+/// Bins of the displacement histogram and cells of [`PointGrid`], px.
+const BIN_PX: f64 = 2.0;
+/// Displacement bins ranked before their recurrence is counted exactly.
+const RANKED_BINS: usize = 24;
+/// Points of `from` whose displacements are counted, at most.
+const SAMPLE: usize = 40;
+
+/// Up to `n` shifts `d` (longer than `min_len`, shorter than `reach`) under which the most of
+/// the points `from` have a point of `to` again at `from + d`, each with that count, most first;
+/// none under which fewer than about `min_fraction` of them recur.
+///
+/// The displacements from (a sample of at most 40 of) the points of `from` to every point of
+/// `to` within `reach` are counted in 2-px bins; the best-filled bins (each with its 3 × 3 neighbourhood, so a cluster
+/// cut by a bin edge counts whole; none next to a better one) are then counted exactly, each
+/// started at the centroid of its 3 × 3 bins' pairs and placed at the mean offset of the
+/// points that recur near it (refined once).
+pub(crate) fn recurring_shifts(
+    from: &[[f64; 2]],
+    to: &PointGrid,
+    reach: f64,
+    min_len: f64,
+    min_fraction: f64,
+    n: usize,
+) -> Vec<([f64; 2], usize)> {
+    let half = (reach / BIN_PX).ceil() as i64 + 1;
+    let side = (2 * half + 1) as usize;
+    let mut hist = vec![0u32; side * side];
+    // The histogram only finds where to look: a sample of `from` does as well, at a bounded cost.
+    let step = from.len().div_ceil(SAMPLE).max(1);
+    let sample: Vec<[f64; 2]> = from.iter().step_by(step).copied().collect();
+    for m in &sample {
+        for q in to.points() {
+            let d = [q[0] - m[0], q[1] - m[1]];
+            if d[0] * d[0] + d[1] * d[1] > reach * reach {
+                continue;
+            }
+            let (i, j) = ((d[0] / BIN_PX).round() as i64 + half, (d[1] / BIN_PX).round() as i64 + half);
+            hist[j as usize * side + i as usize] += 1;
+        }
+    }
+    let box_sum = |i: usize, j: usize| -> u32 {
+        let mut sum = 0;
+        for y in j.saturating_sub(1)..=(j + 1).min(side - 1) {
+            for x in i.saturating_sub(1)..=(i + 1).min(side - 1) {
+                sum += hist[y * side + x];
+            }
+        }
+        sum
+    };
+    let min_bins = (min_len / BIN_PX).floor() as i64;
+    // A cluster of at least `min_count` pairs puts a ninth of them in one of its 3 × 3 bins.
+    let min_count = (min_fraction * sample.len() as f64).ceil() as u32;
+    let mut ranked: Vec<(u32, usize, usize)> = Vec::new();
+    for j in 0..side {
+        for i in 0..side {
+            let (di, dj) = (i as i64 - half, j as i64 - half);
+            if 9 * hist[j * side + i] < min_count.max(1) || di * di + dj * dj <= min_bins * min_bins {
+                continue;
+            }
+            let count = box_sum(i, j);
+            if count >= min_count {
+                ranked.push((count, i, j));
+            }
+        }
+    }
+    ranked.sort_by(|a, b| b.0.cmp(&a.0).then((a.1, a.2).cmp(&(b.1, b.2))));
+    let mut chosen: Vec<(usize, usize)> = Vec::new();
+    for &(_, i, j) in &ranked {
+        if chosen.len() == RANKED_BINS {
+            break;
+        }
+        if chosen.iter().all(|&(ci, cj)| ci.abs_diff(i) > 1 || cj.abs_diff(j) > 1) {
+            chosen.push((i, j));
+        }
+    }
+    let mut out: Vec<([f64; 2], usize)> = chosen
+        .into_iter()
+        .filter_map(|(i, j)| {
+            // Start from the centroid of the 3 × 3 bins' pairs, then take the mean offset of the
+            // points that recur near it, twice over.
+            let (mut total, mut sum) = (0.0, [0.0, 0.0]);
+            for y in j.saturating_sub(1)..=(j + 1).min(side - 1) {
+                for x in i.saturating_sub(1)..=(i + 1).min(side - 1) {
+                    let c = hist[y * side + x] as f64;
+                    total += c;
+                    sum = [sum[0] + c * (x as i64 - half) as f64, sum[1] + c * (y as i64 - half) as f64];
+                }
+            }
+            let mut d = [sum[0] / total * BIN_PX, sum[1] / total * BIN_PX];
+            for _ in 0..2 {
+                let (mut count, mut sum) = (0usize, [0.0, 0.0]);
+                for m in from {
+                    if let Some(q) = to.nearest_within([m[0] + d[0], m[1] + d[1]], BIN_PX) {
+                        count += 1;
+                        sum = [sum[0] + q[0] - m[0], sum[1] + q[1] - m[1]];
+                    }
+                }
+                if count == 0 {
+                    return None;
+                }
+                d = [sum[0] / count as f64, sum[1] / count as f64];
+            }
+            let recur =
+                from.iter().filter(|m| to.nearest_within([m[0] + d[0], m[1] + d[1]], REPEAT_PX).is_some()).count();
+            Some((d, recur))
+        })
+        .filter(|(d, _)| d[0].hypot(d[1]) > min_len)
+        .collect();
+    out.sort_by(|a, b| b.1.cmp(&a.1).then(a.0[0].total_cmp(&b.0[0])).then(a.0[1].total_cmp(&b.0[1])));
+    out.truncate(n);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn has(shifts: &[([f64; 2], usize)], d: [f64; 2], at_least: usize) -> bool {
+        shifts.iter().any(|(s, c)| (s[0] - d[0]).abs() < 0.01 && (s[1] - d[1]).abs() < 0.01 && *c >= at_least)
+    }
+
+    #[test]
+    fn a_lattice_recurs_at_its_pitch() {
+        // A 5 × 5 lattice of pitch (14.5, 0) × (0, 20).
+        let pts: Vec<[f64; 2]> = (0..5).flat_map(|j| (0..5).map(move |i| [i as f64 * 14.5, j as f64 * 20.0])).collect();
+        let shifts = recurring_shifts(&pts, &PointGrid::new(pts.clone()), 150.0, 3.0, 0.1, 8);
+        assert!(has(&shifts, [14.5, 0.0], 20) && has(&shifts, [-14.5, 0.0], 20), "{shifts:?}");
+        assert!(has(&shifts, [0.0, 20.0], 20) && has(&shifts, [0.0, -20.0], 20), "{shifts:?}");
+        assert!(shifts.iter().all(|(d, _)| d[0].hypot(d[1]) > 3.0));
+    }
+
+    #[test]
+    fn a_block_placed_twice_recurs_at_its_offset_and_nothing_else_does() {
+        // 30 scattered points and their copy 120.3 px right and 0.4 px down.
+        let mut state = 7u64;
+        let mut next = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let block: Vec<[f64; 2]> = (0..30).map(|_| [100.0 * next(), 100.0 * next()]).collect();
+        let mut all = block.clone();
+        all.extend(block.iter().map(|p| [p[0] + 120.3, p[1] + 0.4]));
+        let shifts = recurring_shifts(&block, &PointGrid::new(all), 200.0, 3.0, 0.5, 4);
+        assert_eq!(shifts.len(), 1, "{shifts:?}");
+        assert!((shifts[0].0[0] - 120.3).abs() < 1e-9 && (shifts[0].0[1] - 0.4).abs() < 1e-9, "{shifts:?}");
+        assert_eq!(shifts[0].1, 30);
+    }
+
+    #[test]
+    fn the_grid_finds_the_nearest_point_within_the_radius() {
+        let grid = PointGrid::new(vec![[10.0, 10.0], [10.6, 10.0], [30.0, 30.0]]);
+        assert_eq!(grid.nearest_within([10.5, 10.0], 1.0), Some([10.6, 10.0]));
+        assert_eq!(grid.nearest_within([20.0, 20.0], 1.0), None);
+    }
+}
