@@ -160,6 +160,37 @@ fn angle_and_scale_priors_keep_the_truth_and_rule_out_the_rest() {
     }
 }
 
+/// A fixed pseudo-random sequence in `0..n` (an LCG: no generator needed for a few boxes).
+fn lcg(mut state: u64) -> impl FnMut(u32) -> u32 {
+    move |n| {
+        state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((state >> 33) % n as u64) as u32
+    }
+}
+
+/// A map built from one image in memory.
+fn map_of_image(image: &GrayImage) -> WaferMap {
+    let w = image.width();
+    WaferMap::from_source(w, image.height(), 0.5, &MapConfig::default(), |x, y, tw, th| {
+        let mut out = Vec::with_capacity((tw * th) as usize);
+        for yy in y..y + th {
+            out.extend_from_slice(&image.pixels()[(yy * w + x) as usize..(yy * w + x + tw) as usize]);
+        }
+        GrayImage::new(tw, th, out)
+    })
+    .expect("map builds")
+}
+
+/// The `size` × `size` view of `image` whose top-left pixel is `(x0, y0)`, unrotated.
+fn view_of(image: &GrayImage, x0: u32, y0: u32, size: u32) -> GrayImage {
+    let w = image.width();
+    let mut view = Vec::with_capacity((size * size) as usize);
+    for y in y0..y0 + size {
+        view.extend_from_slice(&image.pixels()[(y * w + x0) as usize..(y * w + x0 + size) as usize]);
+    }
+    GrayImage::new(size, size, view).expect("view size")
+}
+
 /// A field whose layout is the same turned by 180° about its centre (rectangles placed in pairs,
 /// each the other's half-turn) tells 0° from 180° no better than a coin: the answer is ambiguous,
 /// with both poses among the candidates, never one of them found.
@@ -167,12 +198,7 @@ fn angle_and_scale_priors_keep_the_truth_and_rule_out_the_rest() {
 fn a_field_symmetric_under_a_half_turn_is_ambiguous() {
     let (w, h) = (768u32, 768u32);
     let mut px = vec![40f32; (w * h) as usize];
-    // A fixed pseudo-random set of rectangles (an LCG: no generator needed for 60 boxes).
-    let mut state = 0x2545_f491_4f6c_dd1du64;
-    let mut next = |n: u32| {
-        state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-        ((state >> 33) % n as u64) as u32
-    };
+    let mut next = lcg(0x2545_f491_4f6c_dd1d);
     for _ in 0..60 {
         let (x0, y0) = (next(w - 40), next(h - 40));
         let (x1, y1) = (x0 + 6 + next(34), y0 + 6 + next(34));
@@ -184,20 +210,9 @@ fn a_field_symmetric_under_a_half_turn_is_ambiguous() {
         }
     }
     let image = GrayImage::new(w, h, px).unwrap();
-    let map = WaferMap::from_source(w, h, 0.5, &MapConfig::default(), |x, y, tw, th| {
-        let mut out = Vec::with_capacity((tw * th) as usize);
-        for yy in y..y + th {
-            out.extend_from_slice(&image.pixels()[(yy * w + x) as usize..(yy * w + x + tw) as usize]);
-        }
-        GrayImage::new(tw, th, out)
-    })
-    .unwrap();
-    // The 256 × 256 view centred on the symmetry centre (383.5, 383.5), unrotated.
-    let mut view = Vec::with_capacity(256 * 256);
-    for y in 256..512u32 {
-        view.extend_from_slice(&image.pixels()[(y * w + 256) as usize..(y * w + 512) as usize]);
-    }
-    let eye = GrayImage::new(256, 256, view).unwrap();
+    let map = map_of_image(&image);
+    // The 256 × 256 view centred on the symmetry centre (383.5, 383.5).
+    let eye = view_of(&image, 256, 256, 256);
     let answer = Localizer::new(&map, LocalizerConfig::default()).unwrap().localize(&eye).unwrap();
     let Localization::Ambiguous { candidates } = &answer else { panic!("not ambiguous: {answer:?}") };
     let angle = |t: &[f64; 4]| t[1].atan2(t[0]).to_degrees();
@@ -211,11 +226,7 @@ fn a_view_of_a_block_the_map_repeats_is_never_found_at_one_copy() {
     // of the row matches the map again 200 px to either side.
     let (w, h, pitch) = (1000u32, 512u32, 200u32);
     let mut px = vec![40f32; (w * h) as usize];
-    let mut state = 0x9e37_79b9_7f4a_7c15u64;
-    let mut next = |n: u32| {
-        state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-        ((state >> 33) % n as u64) as u32
-    };
+    let mut next = lcg(0x9e37_79b9_7f4a_7c15);
     for _ in 0..45 {
         let (x0, y0) = (next(pitch - 30), next(h - 40));
         let (x1, y1) = (x0 + 6 + next(24), y0 + 6 + next(34));
@@ -228,21 +239,10 @@ fn a_view_of_a_block_the_map_repeats_is_never_found_at_one_copy() {
         }
     }
     let image = GrayImage::new(w, h, px).unwrap();
-    let map = WaferMap::from_source(w, h, 0.5, &MapConfig::default(), |x, y, tw, th| {
-        let mut out = Vec::with_capacity((tw * th) as usize);
-        for yy in y..y + th {
-            out.extend_from_slice(&image.pixels()[(yy * w + x) as usize..(yy * w + x + tw) as usize]);
-        }
-        GrayImage::new(tw, th, out)
-    })
-    .unwrap();
+    let map = map_of_image(&image);
     let localizer = Localizer::new(&map, LocalizerConfig::default()).unwrap();
     for x0 in [300u32, 410] {
-        let mut view = Vec::with_capacity(256 * 256);
-        for y in 128..384u32 {
-            view.extend_from_slice(&image.pixels()[(y * w + x0) as usize..(y * w + x0 + 256) as usize]);
-        }
-        let answer = localizer.localize(&GrayImage::new(256, 256, view).unwrap()).unwrap();
+        let answer = localizer.localize(&view_of(&image, x0, 128, 256)).unwrap();
         assert!(answer.found().is_none(), "view at x = {x0} found at one copy: {answer:?}");
         if let Localization::Ambiguous { candidates } = &answer {
             assert!(candidates.len() >= 2, "{candidates:?}");
