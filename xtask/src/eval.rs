@@ -262,7 +262,9 @@ pub fn run(root: &Path, opts: &EvalOptions) -> Result<()> {
         if let Some(f) = r.trace.answers[k0 - 1].found() {
             let truth = truth_centre(&r.truth, wafer.config().eye_size).map_or(String::from("off the map"), |c| {
                 let d = [f.center[0] - c[0], f.center[1] - c[1]];
-                format!("({:.1}, {:.1}) px from the truth", d[0], d[1])
+                let t = r.truth.transform.unwrap_or([1.0, 0.0, 0.0, 0.0]);
+                let (scale, angle) = (t[0].hypot(t[1]), t[1].atan2(t[0]).to_degrees());
+                format!("({:.1}, {:.1}) px from the truth (scale {scale:.3}, angle {angle:.1})", d[0], d[1])
             });
             eprintln!("false alarm {} ({}, present {}): {} inliers, rms {:.2} px, log10 false alarms {:.1}, scale {:.3}, angle {:.1}, {truth}", r.truth.id, r.truth.class.name(), r.truth.present, f.inliers, f.rms_px, f.false_alarm_log10, f.scale, f.angle_deg);
         }
