@@ -484,19 +484,21 @@ impl<'m> Localizer<'m> {
                 }
             }
             // Poses that several bases point at, however low each vote ranks them.
-            let mut pooled = 0;
-            for (_, e) in pool.agreed(2) {
-                if pooled == cfg.pooled_verifications {
-                    break;
+            if cfg.pooled_verifications > 0 {
+                let mut pooled = 0;
+                for (_, e) in pool.agreed(2) {
+                    if pooled == cfg.pooled_verifications {
+                        break;
+                    }
+                    if tried.iter().any(|&c| dist(c, e.center) <= SAME_POSE_PX) {
+                        continue;
+                    }
+                    pooled += 1;
+                    trace.verifications += 1;
+                    tried.push(e.center);
+                    let c = Pending { initial: e.initial, center: e.center, hits: 0, basis: e.map_basis };
+                    self.verify_candidate(&c, k, &eye_features, prior, &mut scored);
                 }
-                if tried.iter().any(|&c| dist(c, e.center) <= SAME_POSE_PX) {
-                    continue;
-                }
-                pooled += 1;
-                trace.verifications += 1;
-                tried.push(e.center);
-                let c = Pending { initial: e.initial, center: e.center, hits: 0, basis: e.map_basis };
-                self.verify_candidate(&c, k, &eye_features, prior, &mut scored);
             }
             let answer = self.decide(&mut scored, trace.verifications, any_candidate, &eye_features);
             // Stop early only on a pose that explains most of the eye-point: a shifted copy of

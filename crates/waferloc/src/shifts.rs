@@ -87,10 +87,10 @@ const SAMPLE: usize = 40;
 /// none under which fewer than about `min_fraction` of them recur.
 ///
 /// The displacements from (a sample of at most 40 of) the points of `from` to every point of
-/// `to` within `reach` are counted in 2-px bins; the best-filled bins (each with its 3 × 3 neighbourhood, so a cluster
-/// cut by a bin edge counts whole; none next to a better one) are then counted exactly, each
-/// started at the centroid of its 3 × 3 bins' pairs and placed at the mean offset of the
-/// points that recur near it (refined once).
+/// `to` within `reach` are counted in 2-px bins; the best-filled bins (each with its 3 × 3
+/// neighbourhood, so a cluster cut by a bin edge counts whole; none next to a better one) are
+/// then counted exactly, each started at the centroid of its 3 × 3 bins' pairs and placed at the
+/// mean offset of the points that recur near it (refined once).
 pub(crate) fn recurring_shifts(
     from: &[[f64; 2]],
     to: &PointGrid,
@@ -115,14 +115,11 @@ pub(crate) fn recurring_shifts(
             hist[j as usize * side + i as usize] += 1;
         }
     }
-    let box_sum = |i: usize, j: usize| -> u32 {
-        let mut sum = 0;
-        for y in j.saturating_sub(1)..=(j + 1).min(side - 1) {
-            for x in i.saturating_sub(1)..=(i + 1).min(side - 1) {
-                sum += hist[y * side + x];
-            }
-        }
-        sum
+    // The 3 × 3 bins around bin (i, j), as (column, row, pairs).
+    let around = |i: usize, j: usize| {
+        let hist = &hist;
+        (j.saturating_sub(1)..=(j + 1).min(side - 1))
+            .flat_map(move |y| (i.saturating_sub(1)..=(i + 1).min(side - 1)).map(move |x| (x, y, hist[y * side + x])))
     };
     let min_bins = (min_len / BIN_PX).floor() as i64;
     // A cluster of at least `min_count` pairs puts a ninth of them in one of its 3 × 3 bins.
@@ -134,7 +131,7 @@ pub(crate) fn recurring_shifts(
             if 9 * hist[j * side + i] < min_count.max(1) || di * di + dj * dj <= min_bins * min_bins {
                 continue;
             }
-            let count = box_sum(i, j);
+            let count: u32 = around(i, j).map(|(_, _, c)| c).sum();
             if count >= min_count {
                 ranked.push((count, i, j));
             }
@@ -156,12 +153,10 @@ pub(crate) fn recurring_shifts(
             // Start from the centroid of the 3 × 3 bins' pairs, then take the mean offset of the
             // points that recur near it, twice over.
             let (mut total, mut sum) = (0.0, [0.0, 0.0]);
-            for y in j.saturating_sub(1)..=(j + 1).min(side - 1) {
-                for x in i.saturating_sub(1)..=(i + 1).min(side - 1) {
-                    let c = hist[y * side + x] as f64;
-                    total += c;
-                    sum = [sum[0] + c * (x as i64 - half) as f64, sum[1] + c * (y as i64 - half) as f64];
-                }
+            for (x, y, c) in around(i, j) {
+                let c = c as f64;
+                total += c;
+                sum = [sum[0] + c * (x as i64 - half) as f64, sum[1] + c * (y as i64 - half) as f64];
             }
             let mut d = [sum[0] / total * BIN_PX, sum[1] / total * BIN_PX];
             for _ in 0..2 {
