@@ -5,7 +5,10 @@
 //! Voronoi cells answer nearest-neighbour queries in O(log n)), the map points near a candidate
 //! location, and an approximate eye → map similarity (from one basis correspondence). Output: a
 //! [`Hypothesis`] with the refitted similarity, its inliers, its RMS residual and the log10 of its
-//! expected number of false alarms — or nothing.
+//! expected number of false alarms — or nothing. The refit also finds how far the eye-point's
+//! corners lie from the map's along their own bisectors ([`Similarity::fit_with_shift`]): blur,
+//! corner rounding and line-width bias move every corner that way, and a view dominated by one
+//! structure would otherwise read that as a change of scale.
 //!
 //! The decision rule ([`chance_log10`]): under the null hypothesis that the pose is wrong, each of
 //! the `m` map points projected into the field lands within the tolerance τ of some eye feature
@@ -56,6 +59,8 @@ impl HasPosition for Vertex {
 pub struct EyeFeatures {
     points: Vec<[f64; 2]>,
     directions: Vec<f64>,
+    /// Unit vectors of `directions`, zero where a point has none (or all zero without directions).
+    units: Vec<[f64; 2]>,
     tri: DelaunayTriangulation<Vertex, (), (), (), HierarchyHintGenerator<f64>>,
     field: (u32, u32),
 }
@@ -69,13 +74,16 @@ impl EyeFeatures {
         let verts: Vec<Vertex> =
             points.iter().enumerate().map(|(i, p)| Vertex { p: Point2::new(p[0], p[1]), id: i as u32 }).collect();
         let tri = DelaunayTriangulation::bulk_load(verts).map_err(|_| VerifyError::BadPoint)?;
-        Ok(Self { points, directions: Vec::new(), tri, field })
+        let units = vec![[0.0; 2]; points.len()];
+        Ok(Self { points, directions: Vec::new(), units, tri, field })
     }
 
     /// Adds each point's direction (radians; NaN where unknown), such as a corner's bisector:
     /// a match then also needs the directions to agree under the pose.
     pub fn with_directions(mut self, directions: Vec<f64>) -> Self {
         if directions.len() == self.points.len() {
+            self.units =
+                directions.iter().map(|d| if d.is_finite() { [d.cos(), d.sin()] } else { [0.0, 0.0] }).collect();
             self.directions = directions;
         }
         self
@@ -100,6 +108,15 @@ impl EyeFeatures {
         let d = v.data();
         let (dx, dy) = (d.p.x - q[0], d.p.y - q[1]);
         Some((d.id as usize, (dx * dx + dy * dy).sqrt()))
+    }
+
+    /// Distance, eye px, from feature `i` to `q` + `shift` along the feature's direction: how far
+    /// the feature lies from where a pose that puts a map point at `q` (eye px) expects it.
+    pub fn residual(&self, i: usize, q: [f64; 2], shift: f64) -> f64 {
+        let u = self.units.get(i).copied().unwrap_or([0.0; 2]);
+        let e = self.points[i];
+        let (dx, dy) = (q[0] + shift * u[0] - e[0], q[1] + shift * u[1] - e[1]);
+        (dx * dx + dy * dy).sqrt()
     }
 
     /// Features per px² of the field.
@@ -127,7 +144,11 @@ pub struct VerifyConfig {
     pub inlier_tolerance_px: f64,
     /// RANSAC iterations over two-point samples. Default 48.
     pub ransac_iterations: usize,
-    /// Refit / rematch rounds after RANSAC. Default 2.
+    /// Refit / rematch rounds after RANSAC. Their match tolerance narrows in equal steps from
+    /// `search_tolerance_px` to `inlier_tolerance_px`: a pose fitted to a cluster of inliers is
+    /// right where they lie but can be off by a per cent in scale or a fraction of a degree, and
+    /// matches at the inlier tolerance alone would never reach the features beyond the cluster
+    /// that would correct it. Default 3.
     pub refine_rounds: usize,
     /// Map points closer than this to the field's border are not tested, eye px. Default 3.
     pub border_px: f64,
@@ -136,6 +157,15 @@ pub struct VerifyConfig {
     /// Where both points of a match carry a direction, they must agree within this under the
     /// pose, degrees. Default 60.
     pub direction_tolerance_deg: f64,
+    /// How strongly the refit holds the features' shift along their bisectors towards 0, in
+    /// squared residuals of points per px² of shift ([`Similarity::fit_with_shift`]; 0 leaves it
+    /// free, a large value turns it off). Default 1.
+    #[serde(default = "default_shift_ridge")]
+    pub shift_ridge: f64,
+}
+
+fn default_shift_ridge() -> f64 {
+    1.0
 }
 
 impl Default for VerifyConfig {
@@ -144,10 +174,11 @@ impl Default for VerifyConfig {
             search_tolerance_px: 3.0,
             inlier_tolerance_px: 1.0,
             ransac_iterations: 48,
-            refine_rounds: 2,
+            refine_rounds: 3,
             border_px: 3.0,
             min_inliers: 10,
             direction_tolerance_deg: 60.0,
+            shift_ridge: default_shift_ridge(),
         }
     }
 }
@@ -159,10 +190,18 @@ pub struct Hypothesis {
     pub transform: Similarity,
     /// `(eye index, map index)` of each inlier; map indices index the slice passed in.
     pub inliers: Vec<(u32, u32)>,
+    /// Each inlier's distance from its eye feature at the pose that matched it (before the
+    /// reported pose's shift along the bisectors), eye px: what the decision counts.
+    #[serde(default)]
+    pub residuals_px: Vec<f64>,
     /// Map points projected inside the field: the trials of the chance model.
     pub tested: usize,
-    /// RMS residual of the inliers, eye px.
+    /// RMS residual of the inliers under `transform` and `shift_px`, eye px.
     pub rms_px: f64,
+    /// How far the eye-point's features lie from the map's along their own bisectors, eye px
+    /// ([`Similarity::fit_with_shift`]), fitted with `transform` on the inliers.
+    #[serde(default)]
+    pub shift_px: f64,
     /// log10 of the chance of at least this many inliers at a wrong pose, for one hypothesis.
     pub chance_log10: f64,
 }
@@ -268,12 +307,22 @@ fn correspond(eye: &EyeFeatures, projected: &[(u32, [f64; 2])], tol: f64, gate: 
     best.iter().enumerate().filter_map(|(ei, b)| b.map(|(mi, d)| (ei as u32, mi, d))).collect()
 }
 
+/// The match tolerance of refine round `round` of `rounds`, eye px: from the search tolerance
+/// down to the inlier tolerance in equal steps (the inlier tolerance alone for one round).
+fn refine_tolerance(cfg: &VerifyConfig, round: usize, rounds: usize) -> f64 {
+    let (wide, narrow) = (cfg.search_tolerance_px.max(cfg.inlier_tolerance_px), cfg.inlier_tolerance_px);
+    if rounds <= 1 {
+        return narrow;
+    }
+    wide + (narrow - wide) * round as f64 / (rounds - 1) as f64
+}
+
 /// Verifies the pose `initial` (eye px → map px) of the eye-point against `map` (map points near
 /// the candidate location, map px).
 ///
 /// Matches map points to eye features around the initial pose, runs RANSAC over two-point
-/// samples of those matches, then refits by least squares on all inliers and rematches
-/// (`refine_rounds` times). Returns `None` when fewer than `min_inliers` remain.
+/// samples of those matches, then rematches and refits by least squares on all matches
+/// (`refine_rounds` times, the tolerance narrowing to the inlier tolerance). Returns `None` when fewer than `min_inliers` remain.
 ///
 /// # Runtime
 /// O(m log n + R·c) for m map points, n eye features, R RANSAC iterations over c matches.
@@ -338,12 +387,13 @@ pub fn verify(
             best = t;
         }
     }
-    // Refit on all inliers, rematch, repeat.
+    // Rematch, refit on all matches, repeat with a narrower tolerance.
     let mut current = best.inverse()?;
-    for _ in 0..cfg.refine_rounds.max(1) {
+    let rounds = cfg.refine_rounds.max(1);
+    for round in 0..rounds {
         let to_eye = current.inverse()?;
         let projected = project(map, &to_eye, field, cfg.border_px);
-        let inliers = correspond(eye, &projected, cfg.inlier_tolerance_px, &gate(&to_eye));
+        let inliers = correspond(eye, &projected, refine_tolerance(cfg, round, rounds), &gate(&to_eye));
         if inliers.len() < cfg.min_inliers {
             return None;
         }
@@ -357,21 +407,29 @@ pub fn verify(
     if inliers.len() < cfg.min_inliers {
         return None;
     }
+    let chance = chance_log10(inliers.len(), projected.len(), model_chance_rate(eye, cfg));
+    // The pose reported: the same inliers refitted with their corners' shift along the bisectors
+    // (which the inliers were not chosen by: the extra freedom would let wrong poses gather
+    // more of them).
+    let src: Vec<[f64; 2]> = inliers.iter().map(|m| map[m.1 as usize]).collect();
+    let dst: Vec<[f64; 2]> = inliers.iter().map(|m| eye.points[m.0 as usize]).collect();
+    let dirs: Vec<[f64; 2]> = inliers.iter().map(|m| eye.units[m.0 as usize]).collect();
+    let (transform, shift_px) = match Similarity::fit_with_shift(&src, &dst, &dirs, cfg.shift_ridge) {
+        Some((polished, shift)) => (polished.inverse().unwrap_or(current), shift),
+        None => (current, 0.0),
+    };
+    let polished_to_eye = transform.inverse().unwrap_or(to_eye);
     let sq: f64 = inliers
         .iter()
-        .map(|m| {
-            let q = to_eye.apply(map[m.1 as usize]);
-            let e = eye.points[m.0 as usize];
-            (q[0] - e[0]).powi(2) + (q[1] - e[1]).powi(2)
-        })
+        .map(|m| eye.residual(m.0 as usize, polished_to_eye.apply(map[m.1 as usize]), shift_px).powi(2))
         .sum();
-    let rms_px = (sq / inliers.len() as f64).sqrt();
-    let chance = chance_log10(inliers.len(), projected.len(), model_chance_rate(eye, cfg));
     Some(Hypothesis {
-        transform: current,
+        transform,
         inliers: inliers.iter().map(|m| (m.0, m.1)).collect(),
+        residuals_px: inliers.iter().map(|m| m.2).collect(),
         tested: projected.len(),
-        rms_px,
+        rms_px: (sq / inliers.len() as f64).sqrt(),
+        shift_px,
         chance_log10: chance,
     })
 }
@@ -457,6 +515,66 @@ mod tests {
         assert!(h.inliers.len() >= 110, "{}", h.inliers.len());
         assert!((h.transform.tx - truth.tx).abs() < 1e-6 && (h.transform.a - truth.a).abs() < 1e-9);
         assert!(h.chance_log10 < -50.0);
+    }
+
+    #[test]
+    fn refinement_reaches_beyond_the_cluster_a_rough_pose_fits() {
+        // The start is right at the field's corner (0, 0) and 2 % too large: within 1 px of the
+        // truth only near that corner, up to 5 px off at the far one.
+        let truth = Similarity { a: 0.9 * 1.2f64.cos(), b: 0.9 * 1.2f64.sin(), tx: 800.0, ty: 200.0 };
+        let eye_pts = lcg_points(150, 11, 256.0);
+        let mut rng = ChaCha8Rng::seed_from_u64(12);
+        let map: Vec<[f64; 2]> = eye_pts
+            .iter()
+            .map(|&p| {
+                let q = truth.apply(p);
+                [q[0] + rng.random_range(-0.3..0.3), q[1] + rng.random_range(-0.3..0.3)]
+            })
+            .collect();
+        let eye = EyeFeatures::new(eye_pts, (256, 256)).unwrap();
+        let rough = Similarity { a: truth.a * 1.02, b: truth.b * 1.02, ..truth };
+        let cfg = VerifyConfig { ransac_iterations: 0, ..VerifyConfig::default() };
+        let h = verify(&eye, MapPoints { points: &map, directions: &[] }, &rough, &cfg, 1).unwrap();
+        assert!(h.inliers.len() >= 140, "{} inliers", h.inliers.len());
+        assert!((h.transform.scale() / truth.scale() - 1.0).abs() < 0.002, "scale {}", h.transform.scale());
+        assert!(refine_tolerance(&cfg, 0, 3) == 3.0 && refine_tolerance(&cfg, 2, 3) == 1.0);
+        assert!(refine_tolerance(&cfg, 0, 1) == 1.0);
+    }
+
+    #[test]
+    fn the_pose_reported_leaves_out_a_shift_of_the_corners_along_their_bisectors() {
+        // Four rectangles' corners, every eye corner moved 0.6 px into its arms (as blur does): a
+        // plain fit reads that as the view being smaller.
+        let truth = Similarity { a: 1.1 * 0.3f64.cos(), b: 1.1 * 0.3f64.sin(), tx: 400.0, ty: 100.0 };
+        let mut eye_pts = Vec::new();
+        let mut dirs = Vec::new();
+        for (cx, cy) in [(70.0, 70.0), (186.0, 72.0), (72.0, 186.0), (184.0, 184.0)] {
+            for (sx, sy) in [(-1.0f64, -1.0f64), (1.0, -1.0), (-1.0, 1.0), (1.0, 1.0)] {
+                eye_pts.push([cx + 50.0 * sx, cy + 40.0 * sy]);
+                dirs.push((-sy).atan2(-sx)); // into the rectangle: towards its arms
+            }
+        }
+        let map: Vec<[f64; 2]> = eye_pts.iter().map(|&p| truth.apply(p)).collect();
+        let moved: Vec<[f64; 2]> =
+            eye_pts.iter().zip(&dirs).map(|(p, d)| [p[0] + 0.6 * d.cos(), p[1] + 0.6 * d.sin()]).collect();
+        let eye = EyeFeatures::new(moved, (256, 256)).unwrap().with_directions(dirs);
+        let cfg = VerifyConfig { min_inliers: 8, ..VerifyConfig::default() };
+        let h = verify(&eye, MapPoints { points: &map, directions: &[] }, &truth, &cfg, 1).unwrap();
+        assert_eq!(h.inliers.len(), 16);
+        // The ridge holds the shift a little short of 0.6 px: it and scale are alike here.
+        assert!((h.shift_px - 0.6).abs() < 0.1, "shift {}", h.shift_px);
+        assert!((h.transform.scale() / truth.scale() - 1.0).abs() < 1e-3, "scale {}", h.transform.scale());
+        assert!(h.rms_px < 0.05, "rms {}", h.rms_px);
+        // With the shift held at 0, the scale takes the corners' shift in.
+        let plain = verify(
+            &eye,
+            MapPoints { points: &map, directions: &[] },
+            &truth,
+            &VerifyConfig { shift_ridge: 1e12, ..cfg },
+            1,
+        )
+        .unwrap();
+        assert!(plain.transform.scale() / truth.scale() - 1.0 > 0.002, "scale {}", plain.transform.scale());
     }
 
     #[test]

@@ -107,6 +107,65 @@ impl Similarity {
         let (a, b) = (num_a / den, num_b / den);
         Some(Self { a, b, tx: dx - (a * sx - b * sy), ty: dy - (b * sx + a * sy) })
     }
+
+    /// The least-squares similarity `S` and shift `δ` (px) with `dst[i] ≈ S(src[i]) + δ·dirs[i]`,
+    /// `dirs` unit vectors (zero where a point has none): a view whose corners all moved along
+    /// their own bisectors by about the same amount — blur, corner rounding and line-width bias
+    /// do that — is fitted without that shift leaking into scale and position. `ridge` holds δ
+    /// towards 0 (it weighs as many points' squared residuals per px² of shift), so a view of a
+    /// single rectangle, whose size and shift cannot be told apart, keeps a plain fit's scale.
+    /// `None` with fewer than two distinct points.
+    ///
+    /// ```
+    /// use waferloc_verify::Similarity;
+    /// let s = Similarity { a: 0.8, b: 0.6, tx: 3.0, ty: -2.0 };
+    /// let src = [[0.0, 0.0], [10.0, 0.0], [0.0, 10.0], [10.0, 10.0], [5.0, 20.0]];
+    /// let dirs = [[0.6, 0.8], [-0.6, 0.8], [0.6, -0.8], [-0.8, -0.6], [1.0, 0.0]];
+    /// let dst: Vec<[f64; 2]> = src.iter().zip(&dirs).map(|(p, u)| {
+    ///     let q = s.apply(*p);
+    ///     [q[0] + 0.5 * u[0], q[1] + 0.5 * u[1]]
+    /// }).collect();
+    /// let (fit, shift) = Similarity::fit_with_shift(&src, &dst, &dirs, 0.0).unwrap();
+    /// assert!((shift - 0.5).abs() < 1e-9 && (fit.a - 0.8).abs() < 1e-9 && (fit.tx - 3.0).abs() < 1e-9);
+    /// ```
+    ///
+    /// # Runtime
+    /// O(n).
+    pub fn fit_with_shift(src: &[[f64; 2]], dst: &[[f64; 2]], dirs: &[[f64; 2]], ridge: f64) -> Option<(Self, f64)> {
+        let n = src.len().min(dst.len()).min(dirs.len());
+        if n < 2 {
+            return None;
+        }
+        // Centre the sources for conditioning: dst = A·(src − c) + t' + δ·u.
+        let inv = 1.0 / n as f64;
+        let c = src[..n].iter().fold([0.0, 0.0], |c, p| [c[0] + p[0] * inv, c[1] + p[1] * inv]);
+        let mut m = nalgebra::Matrix5::<f64>::zeros();
+        let mut r = nalgebra::Vector5::<f64>::zeros();
+        for i in 0..n {
+            let (px, py) = (src[i][0] - c[0], src[i][1] - c[1]);
+            let u = dirs[i];
+            let rows = [
+                (nalgebra::Vector5::new(px, -py, 1.0, 0.0, u[0]), dst[i][0]),
+                (nalgebra::Vector5::new(py, px, 0.0, 1.0, u[1]), dst[i][1]),
+            ];
+            for (j, y) in rows {
+                m += j * j.transpose();
+                r += j * y;
+            }
+        }
+        m[(4, 4)] += ridge.max(0.0);
+        // Without any direction the shift is unconstrained: hold it at 0.
+        if m[(4, 4)] <= 1e-12 {
+            m[(4, 4)] = 1.0;
+        }
+        let x = m.cholesky()?.solve(&r);
+        let (a, b, shift) = (x[0], x[1], x[4]);
+        if !(a.is_finite() && b.is_finite() && shift.is_finite()) || a * a + b * b <= 1e-24 {
+            return None;
+        }
+        let fit = Self { a, b, tx: x[2] - (a * c[0] - b * c[1]), ty: x[3] - (b * c[0] + a * c[1]) };
+        Some((fit, shift))
+    }
 }
 
 #[cfg(test)]
@@ -133,6 +192,32 @@ mod tests {
             let f = Similarity::fit(&src, &dst).unwrap();
             for (p, q) in src.iter().zip(&dst) {
                 let r = f.apply(*p);
+                prop_assert!((r[0] - q[0]).abs() < 1e-6 && (r[1] - q[1]).abs() < 1e-6);
+            }
+        }
+
+        /// With each point moved along its own direction by one shift, the fit with a shift
+        /// recovers both the similarity and the shift.
+        #[test]
+        fn fit_with_shift_recovers_similarity_and_shift(
+            t in similarity(),
+            shift in -2.0..2.0f64,
+            pts in prop::collection::vec((-200.0..200.0f64, -200.0..200.0f64, 0.0..std::f64::consts::TAU), 4..60),
+        ) {
+            let src: Vec<[f64; 2]> = pts.iter().map(|&(x, y, _)| [x, y]).collect();
+            let dirs: Vec<[f64; 2]> = pts.iter().map(|&(_, _, d)| [d.cos(), d.sin()]).collect();
+            prop_assume!(src.iter().any(|p| (p[0] - src[0][0]).hypot(p[1] - src[0][1]) > 10.0));
+            // The shift must be told apart from a translation: directions that do not all agree.
+            let mean = dirs.iter().fold([0.0, 0.0], |m, u| [m[0] + u[0], m[1] + u[1]]);
+            prop_assume!(mean[0].hypot(mean[1]) < 0.8 * dirs.len() as f64);
+            let dst: Vec<[f64; 2]> = src.iter().zip(&dirs).map(|(&p, u)| {
+                let q = t.apply(p);
+                [q[0] + shift * u[0], q[1] + shift * u[1]]
+            }).collect();
+            let (f, s) = Similarity::fit_with_shift(&src, &dst, &dirs, 0.0).unwrap();
+            prop_assert!((s - shift).abs() < 1e-6, "shift {s} against {shift}");
+            for p in &src {
+                let (r, q) = (f.apply(*p), t.apply(*p));
                 prop_assert!((r[0] - q[0]).abs() < 1e-6 && (r[1] - q[1]).abs() < 1e-6);
             }
         }

@@ -140,6 +140,11 @@ pub struct Found {
     pub inliers: usize,
     /// RMS residual of the inliers, eye px.
     pub rms_px: f64,
+    /// How far the eye-point's corners lie from the map's along their own bisectors, eye px
+    /// (positive: into the corner's arms), fitted with the pose: blur, corner rounding and
+    /// line-width bias move corners that way, and left in the pose it would bias the scale.
+    #[serde(default)]
+    pub bisector_shift_px: f64,
     /// log10 of the expected number of false alarms of this answer.
     pub false_alarm_log10: f64,
     /// `1 − 10^false_alarm_log10`, clamped to [0, 1].
@@ -619,7 +624,7 @@ impl<'m> Localizer<'m> {
     /// `ambiguity_ratio` as many eye features as the best pose (or more: then the best pose was
     /// the wrong copy). Two sources of shifts: the most frequent displacements between the map
     /// points under the best pose (`pts`), verified as they are; and the displacements from its
-    /// inliers' map points to the map points around them, kept when at least half of those
+    /// inliers' map points to the map points around them, kept when at least 40 % of those
     /// inliers have a map point again at the shifted place — an array whose motif nearly repeats
     /// within its cell matches itself at a fraction of its pitch, which no displacement among
     /// the field's own points shows.
@@ -670,17 +675,7 @@ impl<'m> Localizer<'m> {
         let (pts, dirs) = self.map.points_near(&t, eye.field());
         let local = local_chance_rate(eye, MapPoints { points: &pts, directions: &dirs }, &t, &cfg.verify);
         let p_full = local.max(model_chance_rate(eye, &cfg.verify));
-        let distances: Vec<f64> = match t.inverse() {
-            Some(inv) => s
-                .matches
-                .iter()
-                .map(|(e, m)| {
-                    let q = inv.apply(*m);
-                    (q[0] - e[0]).hypot(q[1] - e[1])
-                })
-                .collect(),
-            None => Vec::new(),
-        };
+        let distances = &s.hypothesis.residuals_px;
         let tau = cfg.verify.inlier_tolerance_px;
         [0.5, 0.7, 1.0]
             .iter()
@@ -756,6 +751,7 @@ impl<'m> Localizer<'m> {
             scale: t.scale(),
             inliers: h.inliers.len(),
             rms_px: h.rms_px,
+            bisector_shift_px: h.shift_px,
             false_alarm_log10: best_nfa,
             confidence: (1.0 - 10f64.powf(best_nfa)).clamp(0.0, 1.0),
             matches: best.matches.clone(),
@@ -776,7 +772,7 @@ const FIELD_SHIFTS: usize = 3;
 const INLIER_SHIFTS: usize = 6;
 /// … each verified only when this fraction of the inliers' map points recur under it.
 const LATTICE_FLOOR: f64 = 0.25;
-const LATTICE_SCREEN: f64 = 0.5;
+const LATTICE_SCREEN: f64 = 0.4;
 
 /// Screened candidates with fewer hits than this fraction of the best one's are not verified.
 const SCREEN_FRACTION: f64 = 0.85;
