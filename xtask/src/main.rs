@@ -63,9 +63,9 @@ enum Task {
         /// Map size in px, `W,H`.
         #[arg(long, default_value = "4096,4096", value_parser = parse_size)]
         map_size: (u32, u32),
-        /// Eye-points of each side study (plain bins, each variation alone); 0 skips them. 500 keeps
+        /// Eye-points of each side study (plain bins, each variation alone); 0 skips them. 400 keeps
         /// the whole standard run within 5 minutes on this 2-core machine.
-        #[arg(long, default_value_t = 500)]
+        #[arg(long, default_value_t = 400)]
         side_eyes: u64,
         /// Eye-points timed one by one on one thread (default 500; with --baseline ngc, 30 per case;
         /// with --incremental, 100; with --track, 100 timed absolutely beside the scan).

@@ -294,11 +294,19 @@ impl Gate<'_> {
 }
 
 /// Each projected map point matched to its nearest eye feature within `tol` (and agreeing in
-/// direction), one map point per eye feature (the nearer wins).
-fn correspond(eye: &EyeFeatures, projected: &[(u32, [f64; 2])], tol: f64, gate: &Gate) -> Vec<(u32, u32, f64)> {
+/// direction), one map point per eye feature (the nearer wins); each eye feature taken as moved
+/// by `shift` px along its own direction ([`Similarity::fit_with_shift`]; 0 for none).
+fn correspond(
+    eye: &EyeFeatures,
+    projected: &[(u32, [f64; 2])],
+    tol: f64,
+    gate: &Gate,
+    shift: f64,
+) -> Vec<(u32, u32, f64)> {
     let mut best: Vec<Option<(u32, f64)>> = vec![None; eye.points.len()];
     for &(mi, q) in projected {
-        if let Some((ei, d)) = eye.nearest(q) {
+        if let Some((ei, _)) = eye.nearest(q) {
+            let d = eye.residual(ei, q, shift);
             if d <= tol && best[ei].is_none_or(|(_, bd)| d < bd) && gate.agrees(eye, ei, mi) {
                 best[ei] = Some((mi, d));
             }
@@ -343,7 +351,7 @@ pub fn verify(
     };
     let to_eye = initial.inverse()?;
     let projected = project(map, &to_eye, field, cfg.border_px);
-    let matches = correspond(eye, &projected, cfg.search_tolerance_px, &gate(&to_eye));
+    let matches = correspond(eye, &projected, cfg.search_tolerance_px, &gate(&to_eye), 0.0);
     if matches.len() < cfg.min_inliers {
         return None;
     }
@@ -393,7 +401,7 @@ pub fn verify(
     for round in 0..rounds {
         let to_eye = current.inverse()?;
         let projected = project(map, &to_eye, field, cfg.border_px);
-        let inliers = correspond(eye, &projected, refine_tolerance(cfg, round, rounds), &gate(&to_eye));
+        let inliers = correspond(eye, &projected, refine_tolerance(cfg, round, rounds), &gate(&to_eye), 0.0);
         if inliers.len() < cfg.min_inliers {
             return None;
         }
@@ -403,21 +411,29 @@ pub fn verify(
     }
     let to_eye = current.inverse()?;
     let projected = project(map, &to_eye, field, cfg.border_px);
-    let inliers = correspond(eye, &projected, cfg.inlier_tolerance_px, &gate(&to_eye));
+    let inliers = correspond(eye, &projected, cfg.inlier_tolerance_px, &gate(&to_eye), 0.0);
     if inliers.len() < cfg.min_inliers {
         return None;
     }
     let chance = chance_log10(inliers.len(), projected.len(), model_chance_rate(eye, cfg));
-    // The pose reported: the same inliers refitted with their corners' shift along the bisectors
-    // (which the inliers were not chosen by: the extra freedom would let wrong poses gather
-    // more of them).
-    let src: Vec<[f64; 2]> = inliers.iter().map(|m| map[m.1 as usize]).collect();
-    let dst: Vec<[f64; 2]> = inliers.iter().map(|m| eye.points[m.0 as usize]).collect();
-    let dirs: Vec<[f64; 2]> = inliers.iter().map(|m| eye.units[m.0 as usize]).collect();
-    let (transform, shift_px) = match Similarity::fit_with_shift(&src, &dst, &dirs, cfg.shift_ridge) {
-        Some((polished, shift)) => (polished.inverse().unwrap_or(current), shift),
-        None => (current, 0.0),
+    // The pose reported: the same inliers refitted with their corners' shift along the bisectors,
+    // then matched once more under that pose and shift and refitted (the decision's inliers are
+    // not chosen with the shift: the extra freedom would let wrong poses gather more of them).
+    let fit = |pairs: &[(u32, u32, f64)]| {
+        let src: Vec<[f64; 2]> = pairs.iter().map(|m| map[m.1 as usize]).collect();
+        let dst: Vec<[f64; 2]> = pairs.iter().map(|m| eye.points[m.0 as usize]).collect();
+        let dirs: Vec<[f64; 2]> = pairs.iter().map(|m| eye.units[m.0 as usize]).collect();
+        Similarity::fit_with_shift(&src, &dst, &dirs, cfg.shift_ridge)
     };
+    let (mut polished_to_eye, mut shift_px) = fit(&inliers).unwrap_or((to_eye, 0.0));
+    let projected_polished = project(map, &polished_to_eye, field, cfg.border_px);
+    let rematched = correspond(eye, &projected_polished, cfg.inlier_tolerance_px, &gate(&polished_to_eye), shift_px);
+    if rematched.len() >= inliers.len() {
+        if let Some(refit) = fit(&rematched) {
+            (polished_to_eye, shift_px) = refit;
+        }
+    }
+    let transform = polished_to_eye.inverse().unwrap_or(current);
     let polished_to_eye = transform.inverse().unwrap_or(to_eye);
     let sq: f64 = inliers
         .iter()
@@ -457,7 +473,7 @@ pub fn local_chance_rate(eye: &EyeFeatures, map: MapPoints, transform: &Similari
             let shifted = Similarity { tx: to_eye.tx + radius * t.cos(), ty: to_eye.ty + radius * t.sin(), ..to_eye };
             let projected = project(map.points, &shifted, eye.field, cfg.border_px);
             tested += projected.len();
-            matched += correspond(eye, &projected, cfg.inlier_tolerance_px, &gate).len();
+            matched += correspond(eye, &projected, cfg.inlier_tolerance_px, &gate, 0.0).len();
         }
     }
     if tested == 0 {
