@@ -112,7 +112,7 @@ impl EyeFeatures {
 
     /// Distance, eye px, from feature `i` to `q` + `shift` along the feature's direction: how far
     /// the feature lies from where a pose that puts a map point at `q` (eye px) expects it.
-    pub fn residual(&self, i: usize, q: [f64; 2], shift: f64) -> f64 {
+    fn residual(&self, i: usize, q: [f64; 2], shift: f64) -> f64 {
         let u = self.units.get(i).copied().unwrap_or([0.0; 2]);
         let e = self.points[i];
         let (dx, dy) = (q[0] + shift * u[0] - e[0], q[1] + shift * u[1] - e[1]);
@@ -330,7 +330,8 @@ fn refine_tolerance(cfg: &VerifyConfig, round: usize, rounds: usize) -> f64 {
 ///
 /// Matches map points to eye features around the initial pose, runs RANSAC over two-point
 /// samples of those matches, then rematches and refits by least squares on all matches
-/// (`refine_rounds` times, the tolerance narrowing to the inlier tolerance). Returns `None` when fewer than `min_inliers` remain.
+/// (`refine_rounds` times, the tolerance narrowing to the inlier tolerance). Returns `None` when
+/// fewer than `min_inliers` remain.
 ///
 /// # Runtime
 /// O(m log n + R·c) for m map points, n eye features, R RANSAC iterations over c matches.
@@ -433,8 +434,10 @@ pub fn verify(
             (polished_to_eye, shift_px) = refit;
         }
     }
-    let transform = polished_to_eye.inverse().unwrap_or(current);
-    let polished_to_eye = transform.inverse().unwrap_or(to_eye);
+    let (transform, polished_to_eye) = match polished_to_eye.inverse() {
+        Some(t) => (t, polished_to_eye),
+        None => (current, to_eye),
+    };
     let sq: f64 = inliers
         .iter()
         .map(|m| eye.residual(m.0 as usize, polished_to_eye.apply(map[m.1 as usize]), shift_px).powi(2))

@@ -54,7 +54,7 @@ type Bin = (usize, [f64; 2]);
 
 /// The `n` displacements between pairs of `points` (longer than 4 px, shorter than `reach`; d
 /// and −d alike) that recur most often, at least `floor` times each, most frequent first: counted
-/// in 2-px bins, each the mean of its pairs.
+/// in bins of [`BIN_PX`], each the mean of its pairs.
 pub(crate) fn frequent_displacements(points: &[[f64; 2]], reach: f64, floor: usize, n: usize) -> Vec<[f64; 2]> {
     let mut hist: std::collections::HashMap<(i64, i64), Bin> = std::collections::HashMap::new();
     for (i, p) in points.iter().enumerate() {
@@ -65,7 +65,7 @@ pub(crate) fn frequent_displacements(points: &[[f64; 2]], reach: f64, floor: usi
                 continue;
             }
             let d = if d[1] > 0.0 || (d[1] == 0.0 && d[0] > 0.0) { d } else { [-d[0], -d[1]] };
-            let bin = hist.entry(((d[0] / 2.0).round() as i64, (d[1] / 2.0).round() as i64)).or_default();
+            let bin = hist.entry(((d[0] / BIN_PX).round() as i64, (d[1] / BIN_PX).round() as i64)).or_default();
             bin.0 += 1;
             bin.1 = [bin.1[0] + d[0], bin.1[1] + d[1]];
         }
