@@ -24,6 +24,24 @@ pub struct Corner {
     pub bisector: f32,
 }
 
+impl Corner {
+    /// How far the corner's bisector lies from the nearest diagonal of the layout grid, radians
+    /// in `[0, π/4]`, or NaN without a bisector. A Manhattan L-corner's arms run along the grid,
+    /// so its bisector is a grid diagonal (0); debris, scratches and noise make corners at any
+    /// angle. Unchanged by rotation, scale and polarity.
+    ///
+    /// ```
+    /// use waferloc_features::Corner;
+    /// let l_corner = Corner { x: 0.0, y: 0.0, strength: 1.0, orientation: 0.1, bisector: 0.1 + 3.0 * std::f32::consts::FRAC_PI_4, };
+    /// assert!(l_corner.diagonal_deviation() < 1e-6);
+    /// let along_an_axis = Corner { bisector: 0.1, ..l_corner };
+    /// assert!((along_an_axis.diagonal_deviation() - std::f32::consts::FRAC_PI_4).abs() < 1e-6);
+    /// ```
+    pub fn diagonal_deviation(&self) -> f32 {
+        wrap_quarter(self.bisector - self.orientation - std::f32::consts::FRAC_PI_4).abs()
+    }
+}
+
 /// Detector parameters. Lengths in px of the image being read.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DetectorConfig {
@@ -42,7 +60,7 @@ pub struct DetectorConfig {
     pub nms_radius_px: u32,
     /// Side of the square cells that share the cap. Default 64.
     pub cell_px: u32,
-    /// At most this many corners per cell, strongest first. Default 12.
+    /// At most this many corners per cell, strongest first. Default 20.
     pub max_per_cell: usize,
     /// Corners closer than this to the border are dropped. Default 4.
     pub border_px: u32,
@@ -64,7 +82,7 @@ impl Default for DetectorConfig {
             min_strength: 0.12,
             nms_radius_px: 2,
             cell_px: 64,
-            max_per_cell: 12,
+            max_per_cell: 20,
             border_px: 4,
             subpixel: true,
             orientation_radius_px: 32,

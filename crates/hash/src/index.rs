@@ -29,6 +29,13 @@ pub struct IndexConfig {
     /// Bases whose orientation key lies within this of 0 (axis-aligned pairs, very common in
     /// Manhattan layouts) are not stored, degrees. Default 3.
     pub axis_exclusion_deg: f64,
+    /// Bases are stored only between L-corners: corners whose bisector lies within this of a grid
+    /// diagonal ([`Corner::diagonal_deviation`]), degrees; 45 stores every pair. Debris,
+    /// scratches and noise make an eye-point's corners at other angles, and the layout's own
+    /// T-junctions and line ends are the least repeatable corners: bases of them are rarely
+    /// true, and storing none halves the table. Every corner is still hashed as a point of
+    /// the bases near it. Default 15.
+    pub basis_diagonal_tolerance_deg: f64,
     /// Binning of basis-frame coordinates. Default rehashed.
     pub binning: Binning,
     /// Bins along ρ (or u). Default 14.
@@ -54,6 +61,7 @@ impl Default for IndexConfig {
             scale_range: [0.8, 1.25],
             neighbourhood: 0.7,
             axis_exclusion_deg: 3.0,
+            basis_diagonal_tolerance_deg: 15.0,
             binning: Binning::Rehashed,
             bins_a: 14,
             bins_b: 128,
@@ -65,6 +73,13 @@ impl Default for IndexConfig {
 }
 
 impl IndexConfig {
+    /// Whether bases are stored with `corner` as one end: an L-corner within
+    /// `basis_diagonal_tolerance_deg` of a grid diagonal, or any corner at 45.
+    pub fn basis_corner(&self, corner: &Corner) -> bool {
+        self.basis_diagonal_tolerance_deg >= 45.0
+            || corner.diagonal_deviation() < self.basis_diagonal_tolerance_deg.to_radians() as f32
+    }
+
     /// Checks ranges; errors name the field.
     pub fn validate(&self) -> Result<(), HashError> {
         let bad = |field: &'static str, value: f64| Err(HashError::InvalidConfig { field, value });
@@ -86,6 +101,10 @@ impl IndexConfig {
         }
         if !(self.axis_exclusion_deg.is_finite() && (0.0..40.0).contains(&self.axis_exclusion_deg)) {
             return bad("axis_exclusion_deg", self.axis_exclusion_deg);
+        }
+        let t = self.basis_diagonal_tolerance_deg;
+        if !(t.is_finite() && t > 0.0 && t <= 45.0) {
+            return bad("basis_diagonal_tolerance_deg", t);
         }
         for (f, v) in [("bins_a", self.bins_a), ("bins_b", self.bins_b), ("bins_phi", self.bins_phi)] {
             if v == 0 || v > 4096 {
@@ -332,10 +351,14 @@ impl HashIndex {
         let (lo2, hi2) = (config.basis_min_px.powi(2), config.basis_max_px.powi(2));
         let excl = config.axis_exclusion_deg.to_radians();
         // The bases, numbered in Z order of their midpoints.
+        let in_bases: Vec<bool> = features.iter().map(|c| config.basis_corner(c)).collect();
         let mut bases: Vec<(u32, Basis)> = Vec::new();
         for (i, p) in points.iter().enumerate() {
+            if !in_bases[i] {
+                continue;
+            }
             buckets.near(p64(*p), config.basis_max_px, |j| {
-                if j as usize <= i {
+                if j as usize <= i || !in_bases[j as usize] {
                     return;
                 }
                 let q = points[j as usize];

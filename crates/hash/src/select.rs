@@ -10,14 +10,23 @@ const SPREAD: usize = 3;
 /// Corners closer than this to another are not used in bases, px.
 const MIN_ISOLATION_PX: f32 = 5.0;
 
+/// An eye corner ends a basis only when its bisector lies this much closer to a grid diagonal
+/// than the index requires of its map bases ([`IndexConfig::basis_diagonal_tolerance_deg`]),
+/// degrees: an eye corner's bisector is measured under blur and noise, and one near the limit is
+/// as likely debris as an L-corner (`docs/BENCHMARKS.md`, "Bases from L-corners").
+///
+/// [`IndexConfig::basis_diagonal_tolerance_deg`]: crate::IndexConfig::basis_diagonal_tolerance_deg
+const DIAGONAL_MARGIN_DEG: f64 = 3.0;
+
 /// Picks up to `n` bases among the eye-point's corners for voting, best first.
 ///
 /// A basis qualifies when its length maps into the stored range at every scale the index serves,
 /// its orientation key is neither axis-aligned nor diagonal, its neighbourhood lies mostly inside
-/// the field, and both corners have arms and no close neighbour. Qualifying pairs among the 80
-/// strongest corners after the top tenth are taken in order of their strength ranks, one per cell of a 3 × 3 grid
-/// over the field per round, each corner in at most one basis: one bad corner spoils at most one
-/// basis, and one bad area few.
+/// the field, and both corners are L-corners (bisector near a grid diagonal) with arms and no
+/// close neighbour. Qualifying pairs among the 80 strongest such corners after the top tenth are
+/// taken in order of their strength ranks, one per cell of a 3 × 3 grid over the field per round,
+/// each corner in at most one basis: one bad corner spoils at most one basis, and one bad area
+/// few.
 pub fn select_bases(
     index: &HashIndex,
     eye: &[Corner],
@@ -38,6 +47,12 @@ pub fn select_bases(
     // The very strongest corners are the least likely to be on the map: full-contrast debris and
     // scratches outshine every layer edge. Skip the top tenth.
     order.drain(..order.len() / 10);
+    // Only L-corners, whose map counterparts the index holds bases of.
+    let stored = index.config().basis_diagonal_tolerance_deg;
+    if stored < 45.0 {
+        let tolerance = (stored - DIAGONAL_MARGIN_DEG).max(0.0).to_radians() as f32;
+        order.retain(|&i| eye[i].diagonal_deviation() < tolerance);
+    }
     order.truncate(80);
     let (w, h) = (field.0 as f64, field.1 as f64);
     let keep_in = 0.6 * index.config().neighbourhood;
@@ -89,4 +104,41 @@ pub fn select_bases(
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::IndexConfig;
+
+    #[test]
+    fn bases_come_from_l_corners_even_where_corners_at_odd_angles_are_stronger() {
+        // Corners scattered over a 256 × 256 field on a grid turned by 0.2 rad: the even ones are
+        // L-corners (bisector on a grid diagonal), the odd ones, all stronger, point along an axis.
+        let grid = 0.2f32;
+        let mut corners: Vec<Corner> = Vec::new();
+        let mut state = 12345u64;
+        let mut next = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 33) as f32 / (1u64 << 31) as f32
+        };
+        while corners.len() < 60 {
+            let (x, y) = (10.0 + 236.0 * next(), 10.0 + 236.0 * next());
+            if corners.iter().any(|c| (c.x - x).hypot(c.y - y) < 8.0) {
+                continue;
+            }
+            let l_corner = corners.len() % 2 == 0;
+            let quadrant = (corners.len() / 2 % 4) as f32 * std::f32::consts::FRAC_PI_2;
+            let turn = grid + quadrant + if l_corner { std::f32::consts::FRAC_PI_4 } else { 0.0 };
+            let bisector = if turn > std::f32::consts::PI { turn - std::f32::consts::TAU } else { turn };
+            let strength = if l_corner { 0.5 } else { 0.9 } + 0.001 * corners.len() as f32;
+            corners.push(Corner { x, y, strength, orientation: grid, bisector });
+        }
+        let index = HashIndex::build(&corners, 256.0, 256.0, IndexConfig::default()).unwrap();
+        let bases = select_bases(&index, &corners, (256, 256), 8, &VoteConfig::default());
+        assert!(bases.len() >= 4, "only {} bases", bases.len());
+        for (i, j) in bases {
+            assert!(i % 2 == 0 && j % 2 == 0, "basis ({i}, {j}) uses a corner at an odd angle");
+        }
+    }
 }

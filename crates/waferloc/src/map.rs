@@ -12,8 +12,8 @@ use crate::Error;
 /// How a map is built.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MapConfig {
-    /// Corner detection on the map. The default keeps 20 corners per cell where an eye-point
-    /// keeps 12, so the map holds the corners an eye-point at any scale in range may see.
+    /// Corner detection on the map. The default is the eye-points' own detector
+    /// ([`DetectorConfig::default`]: up to 20 corners per 64-px cell).
     pub detector: DetectorConfig,
     /// The index.
     pub index: IndexConfig,
@@ -23,8 +23,7 @@ pub struct MapConfig {
 
 impl Default for MapConfig {
     fn default() -> Self {
-        let eye = DetectorConfig::default();
-        Self { detector: DetectorConfig { max_per_cell: 20, ..eye }, index: IndexConfig::default(), tile_px: 1024 }
+        Self { detector: DetectorConfig::default(), index: IndexConfig::default(), tile_px: 1024 }
     }
 }
 
