@@ -815,6 +815,12 @@ fn diagnosis_report(rows: &[Diagnosis], cfg: &LocalizerConfig) -> String {
             best[best.len() / 2]
         ));
     }
+    let mut per_eye = vec![0usize; cfg.max_bases + 1];
+    for d in rows {
+        per_eye[d.bases.min(cfg.max_bases)] += 1;
+    }
+    let counts: Vec<String> = per_eye.iter().enumerate().map(|(k, n)| format!("{k}: {n}")).collect();
+    s.push_str(&format!("Eye-points by the number of bases chosen: {}.\n\n", counts.join(", ")));
     let floor = 2 * cfg.verify.min_inliers;
     let mut by: BTreeMap<&str, usize> = BTreeMap::new();
     for d in rows {

@@ -10,6 +10,12 @@ const SPREAD: usize = 3;
 /// Corners closer than this to another are not used in bases, px.
 const MIN_ISOLATION_PX: f32 = 5.0;
 
+/// A corner ends at most this many of the eye-point's bases, and a second only once every
+/// qualifying pair of unused corners has been taken: one bad corner spoils few bases, yet an
+/// eye-point with few L-corners still gets its full number (`docs/BENCHMARKS.md`, "Bases from
+/// L-corners").
+const MAX_BASES_PER_CORNER: u8 = 2;
+
 /// An eye corner ends a basis only when its bisector lies this much closer to a grid diagonal
 /// than the index requires of its map bases ([`IndexConfig::basis_diagonal_tolerance_deg`]),
 /// degrees: an eye corner's bisector is measured under blur and noise, and one near the limit is
@@ -25,8 +31,8 @@ const DIAGONAL_MARGIN_DEG: f64 = 3.0;
 /// the field, and both corners are L-corners (bisector near a grid diagonal) with arms and no
 /// close neighbour. Qualifying pairs among the 80 strongest such corners after the top tenth are
 /// taken in order of their strength ranks, one per cell of a 3 × 3 grid over the field per round,
-/// each corner in at most one basis: one bad corner spoils at most one basis, and one bad area
-/// few.
+/// each corner in one basis until such pairs run out and then in up to [`MAX_BASES_PER_CORNER`]:
+/// one bad corner spoils few bases, and one bad area few.
 pub fn select_bases(
     index: &HashIndex,
     eye: &[Corner],
@@ -79,8 +85,10 @@ pub fn select_bases(
     }
     pairs.sort_unstable();
     // Rounds over the field's cells: each round takes the best unused pair of every cell, so the
-    // bases spread over the field and one obliterated or unlike area spoils few of them.
-    let mut used = vec![false; eye.len()];
+    // bases spread over the field and one obliterated or unlike area spoils few of them. When no
+    // pair of corners below the current use limit is left, the limit rises.
+    let mut uses = vec![0u8; eye.len()];
+    let mut limit = 1u8;
     let mut taken = vec![false; pairs.len()];
     let mut out = Vec::new();
     while out.len() < n {
@@ -90,17 +98,20 @@ pub fn select_bases(
             if out.len() == n {
                 break;
             }
-            if taken[k] || cell_done[cell] || used[i] || used[j] {
+            if taken[k] || cell_done[cell] || uses[i] >= limit || uses[j] >= limit {
                 continue;
             }
             taken[k] = true;
             cell_done[cell] = true;
-            used[i] = true;
-            used[j] = true;
+            uses[i] += 1;
+            uses[j] += 1;
             out.push((i, j));
         }
         if out.len() == before {
-            break;
+            if limit >= MAX_BASES_PER_CORNER {
+                break;
+            }
+            limit += 1;
         }
     }
     out
@@ -111,10 +122,10 @@ mod tests {
     use super::*;
     use crate::IndexConfig;
 
-    #[test]
-    fn bases_come_from_l_corners_even_where_corners_at_odd_angles_are_stronger() {
-        // Corners scattered over a 256 × 256 field on a grid turned by 0.2 rad: the even ones are
-        // L-corners (bisector on a grid diagonal), the odd ones, all stronger, point along an axis.
+    /// Corners scattered over a 256 × 256 field on a grid turned by 0.2 rad: those for which
+    /// `is_l(k)` holds are L-corners (bisector on a grid diagonal), the others, all stronger,
+    /// point along an axis.
+    fn field_of_corners(is_l: impl Fn(usize) -> bool) -> Vec<Corner> {
         let grid = 0.2f32;
         let mut corners: Vec<Corner> = Vec::new();
         let mut state = 12345u64;
@@ -127,18 +138,46 @@ mod tests {
             if corners.iter().any(|c| (c.x - x).hypot(c.y - y) < 8.0) {
                 continue;
             }
-            let l_corner = corners.len() % 2 == 0;
+            let l_corner = is_l(corners.len());
             let quadrant = (corners.len() / 2 % 4) as f32 * std::f32::consts::FRAC_PI_2;
             let turn = grid + quadrant + if l_corner { std::f32::consts::FRAC_PI_4 } else { 0.0 };
             let bisector = if turn > std::f32::consts::PI { turn - std::f32::consts::TAU } else { turn };
             let strength = if l_corner { 0.5 } else { 0.9 } + 0.001 * corners.len() as f32;
             corners.push(Corner { x, y, strength, orientation: grid, bisector });
         }
+        corners
+    }
+
+    #[test]
+    fn bases_come_from_l_corners_even_where_corners_at_odd_angles_are_stronger() {
+        let corners = field_of_corners(|k| k % 2 == 0);
         let index = HashIndex::build(&corners, 256.0, 256.0, IndexConfig::default()).unwrap();
         let bases = select_bases(&index, &corners, (256, 256), 8, &VoteConfig::default());
         assert!(bases.len() >= 4, "only {} bases", bases.len());
         for (i, j) in bases {
             assert!(i % 2 == 0 && j % 2 == 0, "basis ({i}, {j}) uses a corner at an odd angle");
         }
+    }
+
+    #[test]
+    fn few_l_corners_share_bases_but_no_corner_ends_more_than_two() {
+        // A third of the corners are L-corners: too few for eight bases of distinct corners.
+        let corners = field_of_corners(|k| k % 3 == 0);
+        let l_corners = corners.iter().filter(|c| c.diagonal_deviation() < 0.01).count();
+        let index = HashIndex::build(&corners, 256.0, 256.0, IndexConfig::default()).unwrap();
+        let bases = select_bases(&index, &corners, (256, 256), 8, &VoteConfig::default());
+        let mut uses = vec![0; corners.len()];
+        for &(i, j) in &bases {
+            assert!(i % 3 == 0 && j % 3 == 0, "basis ({i}, {j}) uses a corner at an odd angle");
+            uses[i] += 1;
+            uses[j] += 1;
+        }
+        assert!(uses.iter().all(|&u| u <= 2), "a corner ends more than two bases: {bases:?}");
+        assert!(uses.contains(&2), "no corner shared although {l_corners} L-corners gave only {} bases", bases.len());
+        assert!(bases.len() >= 6, "only {} bases from {l_corners} L-corners", bases.len());
+        let mut distinct = bases.clone();
+        distinct.sort_unstable();
+        distinct.dedup();
+        assert_eq!(distinct.len(), bases.len(), "a basis chosen twice");
     }
 }
