@@ -73,11 +73,13 @@ impl Default for IndexConfig {
 }
 
 impl IndexConfig {
-    /// Whether bases are stored with `corner` as one end: an L-corner within
-    /// `basis_diagonal_tolerance_deg` of a grid diagonal, or any corner at 45.
-    pub fn basis_corner(&self, corner: &Corner) -> bool {
-        self.basis_diagonal_tolerance_deg >= 45.0
-            || corner.diagonal_deviation() < self.basis_diagonal_tolerance_deg.to_radians() as f32
+    /// Whether `corner` may end a basis: an L-corner within `basis_diagonal_tolerance_deg`
+    /// less `margin_deg` of a grid diagonal, or any corner when the tolerance is 45. The map's
+    /// bases take no margin; an eye-point's take one, because its bisectors are measured under
+    /// blur and noise.
+    pub fn basis_corner(&self, corner: &Corner, margin_deg: f64) -> bool {
+        let tolerance = self.basis_diagonal_tolerance_deg;
+        tolerance >= 45.0 || corner.diagonal_deviation() < (tolerance - margin_deg).max(0.0).to_radians() as f32
     }
 
     /// Checks ranges; errors name the field.
@@ -351,7 +353,7 @@ impl HashIndex {
         let (lo2, hi2) = (config.basis_min_px.powi(2), config.basis_max_px.powi(2));
         let excl = config.axis_exclusion_deg.to_radians();
         // The bases, numbered in Z order of their midpoints.
-        let in_bases: Vec<bool> = features.iter().map(|c| config.basis_corner(c)).collect();
+        let in_bases: Vec<bool> = features.iter().map(|c| config.basis_corner(c, 0.0)).collect();
         let mut bases: Vec<(u32, Basis)> = Vec::new();
         for (i, p) in points.iter().enumerate() {
             if !in_bases[i] {

@@ -54,11 +54,7 @@ pub fn select_bases(
     // scratches outshine every layer edge. Skip the top tenth.
     order.drain(..order.len() / 10);
     // Only L-corners, whose map counterparts the index holds bases of.
-    let stored = index.config().basis_diagonal_tolerance_deg;
-    if stored < 45.0 {
-        let tolerance = (stored - DIAGONAL_MARGIN_DEG).max(0.0).to_radians() as f32;
-        order.retain(|&i| eye[i].diagonal_deviation() < tolerance);
-    }
+    order.retain(|&i| index.config().basis_corner(&eye[i], DIAGONAL_MARGIN_DEG));
     order.truncate(80);
     let (w, h) = (field.0 as f64, field.1 as f64);
     let keep_in = 0.6 * index.config().neighbourhood;

@@ -562,7 +562,8 @@ impl<'m> Localizer<'m> {
     /// Poses that explain the eye-point as well as `best` does but elsewhere: the best pose
     /// shifted where the map repeats what it shows (a lattice, or a block placed twice), and
     /// turned by 180° about the point where the eye-point's features and the map's meet most often
-    /// in the middle (Manhattan rectangles match themselves turned half a circle), each re-verified. Empty when neither explains the eye-point as well.
+    /// in the middle (Manhattan rectangles match themselves turned half a circle), each
+    /// re-verified. Empty when neither explains the eye-point as well.
     fn repeats(&self, best: &Scored, eye: &EyeFeatures) -> Vec<[f64; 4]> {
         // The map points under the best pose, read once for both kinds of repeat.
         let (pts, _) = self.map.points_near(&best.hypothesis.transform, eye.field());
