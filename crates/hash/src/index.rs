@@ -130,6 +130,32 @@ impl IndexConfig {
         (hi > lo).then_some([lo, hi])
     }
 
+    /// The share of `scale_range`, on a log scale, at which an eye-point basis `eye_px` long maps
+    /// into the stored lengths: 1 inside [`IndexConfig::eye_basis_range`], falling to 0 outside
+    /// it. A basis of share ½ finds its map basis stored only if the eye-point's scale lies in
+    /// the right half of the range.
+    ///
+    /// ```
+    /// use waferloc_hash::IndexConfig;
+    /// // Bases of 40–80 map px, eye-points at scales 0.8–1.25.
+    /// let c = IndexConfig::default();
+    /// assert_eq!(c.served_share(57.0), 1.0);
+    /// assert!((c.served_share(40.0) - 0.5).abs() < 1e-12); // stored for scales 1.0–1.25
+    /// assert_eq!(c.served_share(20.0), 0.0);
+    /// ```
+    pub fn served_share(&self, eye_px: f64) -> f64 {
+        let [s0, s1] = self.scale_range;
+        let lo = (self.basis_min_px / eye_px).max(s0);
+        let hi = (self.basis_max_px / eye_px).min(s1);
+        if hi < lo || !eye_px.is_finite() || eye_px <= 0.0 {
+            0.0
+        } else if s1 > s0 {
+            ((hi / lo).ln() / (s1 / s0).ln()).min(1.0)
+        } else {
+            1.0
+        }
+    }
+
     /// This index with plain (u, v) bins instead, about as many per orientation key as the
     /// rehashed (ρ, θ) key space has: the comparison of BRIEF §2.3 at the same table size.
     pub fn plain_counterpart(&self) -> Self {

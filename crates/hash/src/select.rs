@@ -24,15 +24,25 @@ const MAX_BASES_PER_CORNER: u8 = 2;
 /// [`IndexConfig::basis_diagonal_tolerance_deg`]: crate::IndexConfig::basis_diagonal_tolerance_deg
 const DIAGONAL_MARGIN_DEG: f64 = 3.0;
 
+/// Once the pairs whose map bases are stored at every scale the index serves run out, pairs
+/// stored at this share of the scales at least ([`IndexConfig::served_share`]) are taken: an
+/// eye-point of large pads or sparse marks often has no L-corners at the right distance, and a
+/// basis that is right at half the scales beats none (`docs/BENCHMARKS.md`, "Bases at part of
+/// the scales").
+///
+/// [`IndexConfig::served_share`]: crate::IndexConfig::served_share
+const MIN_SERVED_SHARE: f64 = 0.5;
+
 /// Picks up to `n` bases among the eye-point's corners for voting, best first.
 ///
-/// A basis qualifies when its length maps into the stored range at every scale the index serves,
-/// its orientation key is neither axis-aligned nor diagonal, its neighbourhood lies mostly inside
-/// the field, and both corners are L-corners (bisector near a grid diagonal) with arms and no
-/// close neighbour. Qualifying pairs among the 80 strongest such corners after the top tenth are
-/// taken in order of their strength ranks, one per cell of a 3 × 3 grid over the field per round,
-/// each corner in one basis until such pairs run out and then in up to [`MAX_BASES_PER_CORNER`]:
-/// one bad corner spoils few bases, and one bad area few.
+/// A basis qualifies when its length maps into the stored range at every scale the index serves
+/// (or, once such pairs run out, at [`MIN_SERVED_SHARE`] of them), its orientation key is neither
+/// axis-aligned nor diagonal, its neighbourhood lies mostly inside the field, and both corners
+/// are L-corners (bisector near a grid diagonal) with arms and no close neighbour. Qualifying
+/// pairs among the 80 strongest such corners after the top tenth are taken in order of their
+/// strength ranks, one per cell of a 3 × 3 grid over the field per round, each corner in one
+/// basis until such pairs run out and then in up to [`MAX_BASES_PER_CORNER`]: one bad corner
+/// spoils few bases, and one bad area few.
 pub fn select_bases(
     index: &HashIndex,
     eye: &[Corner],
@@ -40,8 +50,7 @@ pub fn select_bases(
     n: usize,
     vote: &VoteConfig,
 ) -> Vec<(usize, usize)> {
-    let Some([lo, hi]) = index.config().eye_basis_range() else { return Vec::new() };
-    let (lo, hi) = (lo * 1.01, hi * 0.99);
+    let config = index.config();
     // Corners likely to be on the map too: with arms (a bisector) and no other corner crowding
     // them, where detection is stable.
     let isolated = |i: usize| {
@@ -54,18 +63,25 @@ pub fn select_bases(
     // scratches outshine every layer edge. Skip the top tenth.
     order.drain(..order.len() / 10);
     // Only L-corners, whose map counterparts the index holds bases of.
-    order.retain(|&i| index.config().basis_corner(&eye[i], DIAGONAL_MARGIN_DEG));
+    order.retain(|&i| config.basis_corner(&eye[i], DIAGONAL_MARGIN_DEG));
     order.truncate(80);
     let (w, h) = (field.0 as f64, field.1 as f64);
-    let keep_in = 0.6 * index.config().neighbourhood;
-    let mut pairs: Vec<(usize, usize, usize, usize)> = Vec::new();
+    let keep_in = 0.6 * config.neighbourhood;
+    // (tier, rank sum, cell, i, j): tier 0 pairs are stored at every scale the index serves (with
+    // 1 % to spare), tier 1 pairs at `MIN_SERVED_SHARE` of them or more.
+    let mut pairs: Vec<(u8, usize, usize, usize, usize)> = Vec::new();
     for (ri, &i) in order.iter().enumerate() {
         for (rj, &j) in order.iter().enumerate().skip(ri + 1) {
             let (a, b) = (&eye[i], &eye[j]);
             let l = ((a.x - b.x) as f64).hypot((a.y - b.y) as f64);
-            if l < lo || l > hi {
+            let share = config.served_share(l * 1.01).min(config.served_share(l * 0.99));
+            let tier = if share >= 1.0 {
+                0
+            } else if share >= MIN_SERVED_SHARE {
+                1
+            } else {
                 continue;
-            }
+            };
             let (mx, my) = (((a.x + b.x) / 2.0) as f64, ((a.y + b.y) / 2.0) as f64);
             let m = keep_in * l;
             if mx < m || my < m || mx > w - 1.0 - m || my > h - 1.0 - m {
@@ -76,38 +92,41 @@ pub fn select_bases(
             }
             let cell = ((mx / w * SPREAD as f64) as usize).min(SPREAD - 1)
                 + SPREAD * ((my / h * SPREAD as f64) as usize).min(SPREAD - 1);
-            pairs.push((ri + rj, cell, i, j));
+            pairs.push((tier, ri + rj, cell, i, j));
         }
     }
     pairs.sort_unstable();
     // Rounds over the field's cells: each round takes the best unused pair of every cell, so the
     // bases spread over the field and one obliterated or unlike area spoils few of them. When no
-    // pair of corners below the current use limit is left, the limit rises.
+    // pair of corners below the current use limit is left, the limit rises; when none of the
+    // tier is left, the next tier's pairs are taken.
     let mut uses = vec![0u8; eye.len()];
-    let mut limit = 1u8;
     let mut taken = vec![false; pairs.len()];
     let mut out = Vec::new();
-    while out.len() < n {
-        let mut cell_done = [false; SPREAD * SPREAD];
-        let before = out.len();
-        for (k, &(_, cell, i, j)) in pairs.iter().enumerate() {
-            if out.len() == n {
-                break;
+    for tier in 0..2u8 {
+        let mut limit = 1u8;
+        while out.len() < n {
+            let mut cell_done = [false; SPREAD * SPREAD];
+            let before = out.len();
+            for (k, &(t, _, cell, i, j)) in pairs.iter().enumerate() {
+                if out.len() == n {
+                    break;
+                }
+                if t != tier || taken[k] || cell_done[cell] || uses[i] >= limit || uses[j] >= limit {
+                    continue;
+                }
+                taken[k] = true;
+                cell_done[cell] = true;
+                uses[i] += 1;
+                uses[j] += 1;
+                out.push((i, j));
             }
-            if taken[k] || cell_done[cell] || uses[i] >= limit || uses[j] >= limit {
-                continue;
+            if out.len() == before {
+                if limit >= MAX_BASES_PER_CORNER {
+                    break;
+                }
+                limit += 1;
             }
-            taken[k] = true;
-            cell_done[cell] = true;
-            uses[i] += 1;
-            uses[j] += 1;
-            out.push((i, j));
-        }
-        if out.len() == before {
-            if limit >= MAX_BASES_PER_CORNER {
-                break;
-            }
-            limit += 1;
         }
     }
     out
@@ -153,6 +172,32 @@ mod tests {
         for (i, j) in bases {
             assert!(i % 2 == 0 && j % 2 == 0, "basis ({i}, {j}) uses a corner at an odd angle");
         }
+    }
+
+    #[test]
+    fn pairs_stored_at_every_scale_come_first_then_those_stored_at_half_of_them() {
+        // L-corners on a grid turned by 0.2 rad, at 57, 44 and 30 px from the first: the first
+        // pair maps into the stored 40–80 px at every scale of 0.8–1.25, the second at 0.91–1.25
+        // only (71 % of the range on a log scale), the third at none.
+        let grid = 0.2f32;
+        let at = |r: f32, turn: f32, strength: f32| {
+            let a = grid + turn;
+            Corner {
+                x: 100.0 + r * a.cos(),
+                y: 100.0 + r * a.sin(),
+                strength,
+                orientation: grid,
+                bisector: grid + std::f32::consts::FRAC_PI_4,
+            }
+        };
+        let corners = vec![at(0.0, 0.0, 0.9), at(57.0, -0.45, 0.8), at(44.0, 0.35, 0.7), at(30.0, 0.4, 0.6)];
+        let index = HashIndex::build(&corners, 256.0, 256.0, IndexConfig::default()).unwrap();
+        assert_eq!(index.config().served_share(57.0), 1.0);
+        assert!((0.5..1.0).contains(&index.config().served_share(44.0)));
+        let bases = select_bases(&index, &corners, (256, 256), 8, &VoteConfig::default());
+        assert_eq!(bases.first(), Some(&(0, 1)), "the pair stored at every scale first: {bases:?}");
+        assert!(bases.contains(&(0, 2)), "the pair stored at part of the scales is missing: {bases:?}");
+        assert!(!bases.contains(&(0, 3)), "a pair stored at no scale was chosen: {bases:?}");
     }
 
     #[test]
