@@ -125,8 +125,28 @@ impl IndexConfig {
     /// The eye-point basis lengths, eye px, that map into the stored range at every scale of
     /// `scale_range`; `None` when the range is too narrow for the scales.
     pub fn eye_basis_range(&self) -> Option<[f64; 2]> {
-        let lo = self.basis_min_px / self.scale_range[0];
-        let hi = self.basis_max_px / self.scale_range[1];
+        self.eye_basis_range_at(1.0)
+    }
+
+    /// The eye-point basis lengths, eye px, whose [`IndexConfig::served_share`] is at least
+    /// `share` (in `(0, 1]`): `[r·basis_min_px / s₁, basis_max_px / (r·s₀)]` with
+    /// `r = (s₁ / s₀)^share` for the scale range `[s₀, s₁]`, since a length `l` maps into the
+    /// stored ones over `min(s₁·l, max) / max(s₀·l, min)` of the scales. `None` when no length
+    /// qualifies. A length test instead of a share per pair: `select_bases` runs it on every
+    /// pair of an eye-point's corners.
+    ///
+    /// ```
+    /// use waferloc_hash::IndexConfig;
+    /// let c = IndexConfig::default();
+    /// let [lo, hi] = c.eye_basis_range_at(0.5).unwrap();
+    /// assert!((lo - 40.0).abs() < 1e-9 && (hi - 80.0).abs() < 1e-9);
+    /// assert!(c.served_share(lo * 1.001) >= 0.5 && c.served_share(lo * 0.999) < 0.5);
+    /// ```
+    pub fn eye_basis_range_at(&self, share: f64) -> Option<[f64; 2]> {
+        let [s0, s1] = self.scale_range;
+        let r = (s1 / s0).powf(share);
+        let lo = r * self.basis_min_px / s1;
+        let hi = self.basis_max_px / (r * s0);
         (hi > lo).then_some([lo, hi])
     }
 

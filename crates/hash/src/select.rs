@@ -51,6 +51,11 @@ pub fn select_bases(
     vote: &VoteConfig,
 ) -> Vec<(usize, usize)> {
     let config = index.config();
+    // Eye lengths stored at every served scale (tier 0) and at `MIN_SERVED_SHARE` of them
+    // (tier 1), each with 1 % to spare.
+    let band = |share: f64| config.eye_basis_range_at(share).map(|[lo, hi]| [lo / 0.99, hi / 1.01]);
+    let (Some(full), Some(part)) = (band(1.0), band(MIN_SERVED_SHARE)) else { return Vec::new() };
+    let within = |[lo, hi]: [f64; 2], l: f64| l >= lo && l <= hi;
     // Corners likely to be on the map too: with arms (a bisector) and no other corner crowding
     // them, where detection is stable.
     let isolated = |i: usize| {
@@ -67,17 +72,15 @@ pub fn select_bases(
     order.truncate(80);
     let (w, h) = (field.0 as f64, field.1 as f64);
     let keep_in = 0.6 * config.neighbourhood;
-    // (tier, rank sum, cell, i, j): tier 0 pairs are stored at every scale the index serves (with
-    // 1 % to spare), tier 1 pairs at `MIN_SERVED_SHARE` of them or more.
+    // (tier, rank sum, cell, i, j).
     let mut pairs: Vec<(u8, usize, usize, usize, usize)> = Vec::new();
     for (ri, &i) in order.iter().enumerate() {
         for (rj, &j) in order.iter().enumerate().skip(ri + 1) {
             let (a, b) = (&eye[i], &eye[j]);
             let l = ((a.x - b.x) as f64).hypot((a.y - b.y) as f64);
-            let share = config.served_share(l * 1.01).min(config.served_share(l * 0.99));
-            let tier = if share >= 1.0 {
+            let tier = if within(full, l) {
                 0
-            } else if share >= MIN_SERVED_SHARE {
+            } else if within(part, l) {
                 1
             } else {
                 continue;
