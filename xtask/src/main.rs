@@ -134,8 +134,8 @@ enum Task {
         /// Dataset seed.
         #[arg(long, default_value_t = 1)]
         seed: u64,
-        /// Eye-points per variation.
-        #[arg(long, default_value_t = 300)]
+        /// Eye-points per variation (at least 1: the table is written into docs/BENCHMARKS.md).
+        #[arg(long, default_value_t = 300, value_parser = clap::value_parser!(u64).range(1..))]
         eyes: u64,
         /// Instead of the table, draw eye-point N with its corners into target/corners.png.
         #[arg(long)]
