@@ -62,8 +62,15 @@ pub struct EyeFeatures {
     /// Unit vectors of `directions`, zero where a point has none (or all zero without directions).
     units: Vec<[f64; 2]>,
     tri: DelaunayTriangulation<Vertex, (), (), (), HierarchyHintGenerator<f64>>,
+    /// The pixels within [`NEAR_PX`] of a feature: a projected map point elsewhere has no
+    /// feature to match at any tolerance up to that, so matching skips its look-up.
+    near: Coverage,
     field: (u32, u32),
 }
+
+/// The reach of [`EyeFeatures`]'s bitmap of pixels near a feature, eye px: the widest matching
+/// tolerance (the search tolerance, 3 px by default) plus a corner's shift along its bisector.
+const NEAR_PX: f64 = 5.0;
 
 impl EyeFeatures {
     /// Triangulates the eye-point's feature points (eye px) of a `field` = `(w, h)` image.
@@ -75,7 +82,8 @@ impl EyeFeatures {
             points.iter().enumerate().map(|(i, p)| Vertex { p: Point2::new(p[0], p[1]), id: i as u32 }).collect();
         let tri = DelaunayTriangulation::bulk_load(verts).map_err(|_| VerifyError::BadPoint)?;
         let units = vec![[0.0; 2]; points.len()];
-        Ok(Self { points, directions: Vec::new(), units, tri, field })
+        let near = Coverage::of_points(&points, field, NEAR_PX);
+        Ok(Self { points, directions: Vec::new(), units, tri, near, field })
     }
 
     /// Adds each point's direction (radians; NaN where unknown), such as a corner's bisector:
@@ -296,6 +304,7 @@ impl Gate<'_> {
 /// Each projected map point matched to its nearest eye feature within `tol` (and agreeing in
 /// direction), one map point per eye feature (the nearer wins); each eye feature taken as moved
 /// by `shift` px along its own direction ([`Similarity::fit_with_shift`]; 0 for none).
+/// `projected` lies inside the field, as [`project`] leaves it.
 fn correspond(
     eye: &EyeFeatures,
     projected: &[(u32, [f64; 2])],
@@ -304,7 +313,12 @@ fn correspond(
     shift: f64,
 ) -> Vec<(u32, u32, f64)> {
     let mut best: Vec<Option<(u32, f64)>> = vec![None; eye.points.len()];
+    // A point farther than `tol + |shift|` from every feature cannot match: skip its look-up.
+    let gated = tol + shift.abs() <= NEAR_PX;
     for &(mi, q) in projected {
+        if gated && !eye.near.covers(q) {
+            continue;
+        }
         if let Some((ei, _)) = eye.nearest(q) {
             let d = eye.residual(ei, q, shift);
             if d <= tol && best[ei].is_none_or(|(_, bd)| d < bd) && gate.agrees(eye, ei, mi) {
@@ -510,6 +524,34 @@ mod tests {
                 let (b, db) = brute_force_nearest(&pts, q).unwrap();
                 assert!((da - db).abs() < 1e-9, "n={n} q={q:?} {a} {b}");
             }
+        }
+    }
+
+    #[test]
+    fn matching_skips_the_look_up_only_where_no_feature_is_within_reach() {
+        // Matches with the bitmap gate equal those of brute-force nearest neighbours, at the
+        // tolerances verification uses and with corners shifted along their bisectors.
+        let pts = lcg_points(150, 5, 256.0);
+        let mut rng = ChaCha8Rng::seed_from_u64(6);
+        let dirs: Vec<f64> = (0..pts.len()).map(|_| rng.random_range(-3.1..3.1)).collect();
+        let eye = EyeFeatures::new(pts.clone(), (256, 256)).unwrap().with_directions(dirs);
+        let projected: Vec<(u32, [f64; 2])> =
+            lcg_points(2000, 7, 255.0).into_iter().enumerate().map(|(i, q)| (i as u32, q)).collect();
+        let gate = Gate { map_dirs: &[], rotation: 0.0, tolerance: 1.0 };
+        for (tol, shift) in [(3.0, 0.0), (2.0, 0.8), (1.0, -1.5), (1.0, 0.0), (4.5, 0.5), (6.0, 0.0)] {
+            let mut want: Vec<Option<(u32, f64)>> = vec![None; pts.len()];
+            for &(mi, q) in &projected {
+                let (ei, _) = brute_force_nearest(&pts, q).unwrap();
+                let d = eye.residual(ei, q, shift);
+                if d <= tol && want[ei].is_none_or(|(_, bd)| d < bd) {
+                    want[ei] = Some((mi, d));
+                }
+            }
+            let want: Vec<(u32, u32, f64)> =
+                want.iter().enumerate().filter_map(|(ei, b)| b.map(|(mi, d)| (ei as u32, mi, d))).collect();
+            let got = correspond(&eye, &projected, tol, &gate, shift);
+            assert!(!want.is_empty(), "tol {tol}: no matches to compare");
+            assert_eq!(got, want, "tol {tol}, shift {shift}");
         }
     }
 

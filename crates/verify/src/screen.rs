@@ -32,12 +32,17 @@ impl Coverage {
     /// # Runtime
     /// O(n·(tolerance + 1)²) for n features.
     pub fn new(eye: &EyeFeatures, tolerance_px: f64) -> Self {
-        let (width, height) = (eye.field().0 as usize, eye.field().1 as usize);
+        Self::of_points(eye.points(), eye.field(), tolerance_px)
+    }
+
+    /// [`Coverage::new`] for bare points of a `field` = `(w, h)` image.
+    pub(crate) fn of_points(points: &[[f64; 2]], field: (u32, u32), tolerance_px: f64) -> Self {
+        let (width, height) = (field.0 as usize, field.1 as usize);
         let words_per_row = width.div_ceil(64);
         let mut bits = vec![0u64; words_per_row * height];
         let reach = tolerance_px.max(0.0) + std::f64::consts::FRAC_1_SQRT_2;
         let r2 = reach * reach;
-        for p in eye.points() {
+        for p in points {
             let (x0, x1) = ((p[0] - reach).ceil().max(0.0), (p[0] + reach).floor().min(width as f64 - 1.0));
             let (y0, y1) = ((p[1] - reach).ceil().max(0.0), (p[1] + reach).floor().min(height as f64 - 1.0));
             if !(x0 <= x1 && y0 <= y1) {
