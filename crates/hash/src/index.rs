@@ -608,11 +608,7 @@ impl HashIndex {
         let reach = self.config.neighbourhood * frame.length;
         let mid = frame.midpoint();
         let bins = self.view();
-        let mut ids: Vec<u32> = Vec::with_capacity(4096);
-        // Every entry read, as (basis id << tag bits) | the eye point that read it: one sort
-        // then groups each basis's votes with each point's repeats side by side.
-        let tag_bits = usize::BITS - eye.len().leading_zeros();
-        let mut tagged: Vec<u64> = Vec::with_capacity(16384);
+        let mut ids: Vec<u32> = Vec::with_capacity(1024);
         for (k, q) in eye.iter().enumerate() {
             if k == e1 || k == e2 {
                 continue;
@@ -625,35 +621,42 @@ impl HashIndex {
             let w = frame.coords(qp);
             let r = cfg.voting_k * voting_sigma(w, cfg.feature_sigma_px, frame.length);
             let class = corner_class(q.bisector as f64, frame.angle, phi);
-            let tag = |id: &u32| (*id as u64) << tag_bits | k as u64;
-            let before = tagged.len();
+            let start = ids.len();
             stats.bins += self.keys.for_each_bin_near(w, r, phi, dphi, |bin| {
-                let bin = self.keys.with_class(bin, class) as usize;
-                ids.clear();
-                match (filter, bins.words(bin)) {
-                    (None, Some(words)) => return tagged.extend(words.iter().map(tag)),
-                    (None, None) => bins.decode(bin, &mut ids),
-                    (Some(ranges), _) => bins.decode_ranges(bin, ranges, &mut ids),
+                let bin = self.keys.with_class(bin, class);
+                match filter {
+                    None => bins.decode(bin as usize, &mut ids),
+                    Some(ranges) => bins.decode_ranges(bin as usize, ranges, &mut ids),
                 }
-                tagged.extend(ids.iter().map(tag));
             }) as u64;
-            stats.entries += (tagged.len() - before) as u64;
+            // One vote per eye point per basis, however many of its bins the basis fills.
+            let mine = &mut ids[start..];
+            stats.entries += mine.len() as u64;
+            radsort::sort(mine);
+            let mut last = u32::MAX;
+            let mut w = start;
+            for i in start..ids.len() {
+                if ids[i] != last {
+                    last = ids[i];
+                    ids[w] = last;
+                    w += 1;
+                }
+            }
+            ids.truncate(w);
         }
-        radsort::sort(&mut tagged);
+        radsort::sort(&mut ids);
         let mut best: Vec<Vote> = Vec::new();
         let mut i = 0;
-        while i < tagged.len() {
-            let id = tagged[i] >> tag_bits;
-            // One vote per eye point per basis, however many of its bins the basis fills.
-            let (mut votes, mut last) = (0u32, u64::MAX);
-            while i < tagged.len() && tagged[i] >> tag_bits == id {
-                votes += (tagged[i] != last) as u32;
-                last = tagged[i];
-                i += 1;
+        while i < ids.len() {
+            let mut j = i;
+            while j < ids.len() && ids[j] == ids[i] {
+                j += 1;
             }
+            let votes = (j - i) as u32;
             if votes >= cfg.min_votes {
-                best.push(Vote { basis: id as u32, votes });
+                best.push(Vote { basis: ids[i], votes });
             }
+            i = j;
         }
         best.sort_by(|a, b| b.votes.cmp(&a.votes).then(a.basis.cmp(&b.basis)));
         best.truncate(cfg.max_candidates);

@@ -389,14 +389,6 @@ pub(crate) enum BinsView<'a> {
 }
 
 impl BinsView<'_> {
-    /// Bin `b`'s ids where they are stored as plain words (no copy needed); `None` when packed.
-    pub(crate) fn words(&self, b: usize) -> Option<&[u32]> {
-        match self {
-            Self::Plain(p) => Some(p.run(b)),
-            Self::Packed(..) => None,
-        }
-    }
-
     /// Appends bin `b`'s ids to `out`.
     pub(crate) fn decode(&self, b: usize, out: &mut Vec<u32>) {
         match self {
