@@ -34,6 +34,8 @@ pub struct EvalOptions {
     pub screen: usize,
     /// Poses pooled across bases verified after each basis (0: none; [`LocalizerConfig`]).
     pub pool: usize,
+    /// Corners' log10 false alarms from which edges may decide (none: never; [`LocalizerConfig`]).
+    pub edge_rescue: Option<f64>,
 }
 
 impl EvalOptions {
@@ -42,6 +44,7 @@ impl EvalOptions {
         LocalizerConfig {
             screened_candidates: self.screen,
             pooled_verifications: self.pool,
+            edge_rescue_log10: self.edge_rescue,
             ..LocalizerConfig::default()
         }
     }

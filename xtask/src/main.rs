@@ -105,6 +105,11 @@ enum Task {
         /// on (the localizer's `pooled_verifications`; 0, the default, verifies none).
         #[arg(long, default_value_t = 0)]
         pool: usize,
+        /// Let the edges decide poses whose corners alone reach log10 expected false alarms at
+        /// most this but not the threshold (the localizer's `edge_rescue_log10`, e.g. -8; off by
+        /// default: such poses are less accurate).
+        #[arg(long, allow_negative_numbers = true)]
+        edge_rescue: Option<f64>,
         /// With --incremental or --track: read the map from this file (built from the same seed
         /// and --map-size), or build it and write it there when the file does not exist yet.
         #[arg(long)]
@@ -167,9 +172,9 @@ fn parse_size(s: &str) -> Result<(u32, u32), String> {
 }
 
 /// The `--quick` gate's hit-rate floor: a little below the measured figure (docs/BENCHMARKS.md).
-const GATE_MIN_HIT: f64 = 0.59;
+const GATE_MIN_HIT: f64 = 0.62;
 /// The `--quick` gate's miss-rate ceiling.
-const GATE_MAX_MISS: f64 = 0.41;
+const GATE_MAX_MISS: f64 = 0.38;
 
 /// The workspace root (xtask lives one level below it).
 fn project_root() -> PathBuf {
@@ -200,7 +205,7 @@ fn main() -> Result<()> {
             ngc::run(&project_root(), seed, map_size, eyes.unwrap_or(300), timing_eyes.unwrap_or(30))
         }
         Task::Eval { map_file: Some(_), .. } => bail!("--map-file goes with --incremental or --track"),
-        Task::Eval { seed, map_size, diagnose: Some(n), variation, screen, pool, .. } => eval::diagnose(
+        Task::Eval { seed, map_size, diagnose: Some(n), variation, screen, pool, edge_rescue, .. } => eval::diagnose(
             &eval::EvalOptions {
                 seed,
                 eyes: 0,
@@ -211,6 +216,7 @@ fn main() -> Result<()> {
                 variation,
                 screen,
                 pool,
+                edge_rescue,
             },
             n,
         ),
@@ -226,6 +232,7 @@ fn main() -> Result<()> {
             variation,
             screen,
             pool,
+            edge_rescue,
             ..
         } => {
             let opts = if quick {
@@ -243,6 +250,7 @@ fn main() -> Result<()> {
                     variation: waferloc_synth::VariationConfig::full(),
                     screen,
                     pool,
+                    edge_rescue,
                 }
             } else {
                 eval::EvalOptions {
@@ -255,6 +263,7 @@ fn main() -> Result<()> {
                     variation,
                     screen,
                     pool,
+                    edge_rescue,
                 }
             };
             eval::run(&project_root(), &opts)

@@ -352,6 +352,15 @@ fn info(path: &Path) -> Result<()> {
     writeln!(out, "bases           {}", m.index().basis_count())?;
     writeln!(out, "index entries   {} in {} bins", m.index().entry_count(), m.index().bin_count())?;
     writeln!(out, "index bytes     {} ({:.1} MiB)", mem.total(), mem.total() as f64 / 1048576.0)?;
+    match m.edges() {
+        Some(e) => writeln!(
+            out,
+            "edge raster     {:.1} MiB, edges in {:.1} % of its 2-px cells",
+            e.bytes() as f64 / 1048576.0,
+            100.0 * e.edge_fraction()
+        )?,
+        None => writeln!(out, "edge raster     none (built from corners: corner evidence only)")?,
+    }
     match m.source() {
         Some(MapSource::Image { path }) => {
             writeln!(out, "models          1 stitched image")?;

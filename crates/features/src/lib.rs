@@ -9,6 +9,8 @@
 //!
 //! Data flow: [`GrayImage`] (u8, u16 or f32 grey levels) → [`detect_corners`] → `Vec<Corner>`.
 //! Large maps go through [`detect_corners_tiled`], which reads them tile by tile.
+//! Edges are the second kind of evidence ([`edge_samples`] of an eye-point, a map's
+//! [`EdgeRaster`]): dense where corners are few, and as polarity-free.
 //!
 //! Invariants:
 //! - Pixel centres are at integer coordinates, x right, y down (BRIEF §3).
@@ -18,10 +20,15 @@
 //! What does not belong here: anything that knows about maps, bases or hashing.
 
 mod detect;
+mod edges;
 mod image;
 mod tiled;
 
 pub use detect::{detect_corners, wrap_quarter, Corner, DetectorConfig};
+pub use edges::{
+    accepted_bins, accepted_bins_at, bin_position, edge_samples, EdgeConfig, EdgeRaster, EdgeSample, ORIENTATION_BINS,
+    RASTER_CELL_PX,
+};
 pub use image::GrayImage;
 pub use tiled::detect_corners_tiled;
 

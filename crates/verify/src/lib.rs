@@ -170,10 +170,19 @@ pub struct VerifyConfig {
     /// free, a large value turns it off). Default 1.
     #[serde(default = "default_shift_ridge")]
     pub shift_ridge: f64,
+    /// The reported pose is refitted last on the matches within this of it, eye px, when they
+    /// are at least `min_inliers` (the decision's inliers stay those at `inlier_tolerance_px`).
+    /// Default 0.5; `None` (or a value not below the inlier tolerance) skips the step.
+    #[serde(default = "default_polish_tolerance_px")]
+    pub polish_tolerance_px: Option<f64>,
 }
 
 fn default_shift_ridge() -> f64 {
     1.0
+}
+
+fn default_polish_tolerance_px() -> Option<f64> {
+    Some(0.5)
 }
 
 impl Default for VerifyConfig {
@@ -187,6 +196,7 @@ impl Default for VerifyConfig {
             min_inliers: 10,
             direction_tolerance_deg: 60.0,
             shift_ridge: default_shift_ridge(),
+            polish_tolerance_px: default_polish_tolerance_px(),
         }
     }
 }
@@ -448,6 +458,18 @@ pub fn verify(
             (polished_to_eye, shift_px) = refit;
         }
     }
+    // Last, the pose refitted on the matches that lie closest to it: at the inlier tolerance, a
+    // corner that blur or a neighbouring edge has pulled aside still counts as a match, and in a
+    // weak pose a few such corners weigh on the fit.
+    if let Some(tol) = cfg.polish_tolerance_px.filter(|&t| t < cfg.inlier_tolerance_px) {
+        let projected_polished = project(map, &polished_to_eye, field, cfg.border_px);
+        let closest = correspond(eye, &projected_polished, tol, &gate(&polished_to_eye), shift_px);
+        if closest.len() >= cfg.min_inliers {
+            if let Some(refit) = fit(&closest) {
+                (polished_to_eye, shift_px) = refit;
+            }
+        }
+    }
     let (transform, polished_to_eye) = match polished_to_eye.inverse() {
         Some(t) => (t, polished_to_eye),
         None => (current, to_eye),
@@ -563,6 +585,36 @@ mod tests {
         assert!((chance_log10(10, 10, 0.5) - 0.5f64.powi(10).log10()).abs() < 1e-9);
         assert_eq!(chance_log10(11, 10, 0.5), f64::NEG_INFINITY);
         assert!(chance_log10(40, 5000, 0.001) < -10.0);
+    }
+
+    #[test]
+    fn the_pose_reported_rests_on_the_closest_matches() {
+        // Every fifth eye corner pulled 0.8 px to the right, as blur or a neighbouring edge pulls
+        // a corner aside: within the inlier tolerance, so they stay matches, but the refit on the
+        // matches within the polish tolerance leaves them out.
+        let truth = Similarity { a: 0.9, b: 0.2, tx: 40.0, ty: 70.0 };
+        let map = lcg_points(400, 11, 400.0);
+        let to_eye = truth.inverse().unwrap();
+        let eye_pts: Vec<[f64; 2]> = map
+            .iter()
+            .map(|&m| to_eye.apply(m))
+            .filter(|p| p[0] > 4.0 && p[1] > 4.0 && p[0] < 252.0 && p[1] < 252.0)
+            .enumerate()
+            .map(|(i, p)| if i % 5 == 0 { [p[0] + 0.8, p[1]] } else { p })
+            .collect();
+        assert!(eye_pts.len() >= 40, "{} eye points", eye_pts.len());
+        let eye = EyeFeatures::new(eye_pts, (256, 256)).unwrap();
+        let side = MapPoints { points: &map, directions: &[] };
+        let error = |cfg: &VerifyConfig| {
+            let h = verify(&eye, side, &truth, cfg, 1).unwrap();
+            let c = [127.5, 127.5];
+            let (p, q) = (h.transform.apply(c), truth.apply(c));
+            ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt()
+        };
+        let polished = error(&VerifyConfig::default());
+        let unpolished = error(&VerifyConfig { polish_tolerance_px: None, ..VerifyConfig::default() });
+        assert!(polished < 0.02, "{polished} px");
+        assert!(unpolished > 0.1, "{unpolished} px");
     }
 
     #[test]

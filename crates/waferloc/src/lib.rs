@@ -24,6 +24,7 @@
 //! assert_eq!(localizer.localize(&eye).unwrap().status(), "not_found");
 //! ```
 
+mod edges;
 mod image_io;
 mod localize;
 mod map;
@@ -37,7 +38,7 @@ pub use localize::{Found, Localization, Localizer, LocalizerConfig, NotFoundReas
 pub use map::{MapConfig, WaferMap};
 pub use mapfile::{frame_payload, MapFileError, FORMAT_VERSION, MAGIC};
 pub use tiles::{MapPixels, MapSource, PlacedTile, TileConfig, TileEntry, TileError, TileManifest, TileReport};
-pub use waferloc_features::{detect_corners, Corner, DetectorConfig, GrayImage};
+pub use waferloc_features::{detect_corners, Corner, DetectorConfig, EdgeConfig, EdgeRaster, GrayImage};
 pub use waferloc_hash::{Binning, IndexConfig, MemoryAccount, VoteConfig, VoteStats};
 pub use waferloc_quadtree::Region;
 pub use waferloc_verify::{Similarity, VerifyConfig};

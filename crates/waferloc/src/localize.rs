@@ -1,7 +1,7 @@
 //! Localization: features → bases → votes → verification → decision.
 
 use serde::{Deserialize, Serialize};
-use waferloc_features::{detect_corners, Corner, DetectorConfig, GrayImage};
+use waferloc_features::{detect_corners, edge_samples, Corner, DetectorConfig, EdgeConfig, EdgeRaster, GrayImage};
 use waferloc_hash::{select_bases, Vote, VoteConfig, VoteStats};
 use waferloc_quadtree::Region;
 use waferloc_verify::{
@@ -9,6 +9,7 @@ use waferloc_verify::{
     Similarity, VerifyConfig,
 };
 
+use crate::edges::EyeEdges;
 use crate::map::WaferMap;
 use crate::pool::{PoolEntry, PosePool};
 use crate::shifts::{frequent_displacements, recurring_shifts, PointGrid, REPEAT_PX};
@@ -56,6 +57,28 @@ pub struct LocalizerConfig {
     /// Stop early once a pose has been accepted with log10 false alarms at most this
     /// (and at least two bases have been tried). Default −60.
     pub early_stop_log10: f64,
+    /// Edge samples of the eye-point, for the edge evidence (the map's `MapConfig::edges` should
+    /// be the same). Edge evidence needs a map built from pixels (`WaferMap::edges`).
+    #[serde(default)]
+    pub edges: EdgeConfig,
+    /// Edge screening: each vote's best this many candidates (by votes) are scored by how many
+    /// of the eye-point's edge samples their two-point pose lays on a map edge of the same
+    /// direction, and the best of them is verified as well (when vote order leaves it out): the
+    /// edges see the whole field, where the vote sees a basis's neighbourhood; only until a pose
+    /// is found. 0: off. Default 100.
+    #[serde(default = "default_edge_screened_candidates")]
+    pub edge_screened_candidates: usize,
+    /// Edge rescue: a pose whose corners alone reach log10 expected false alarms at most this,
+    /// but not `max_false_alarm_log10`, is accepted when its corners and edges together do (the
+    /// edges' chance, measured against wrong poses, is added to the corners'). Such poses rest on
+    /// few corners and are less accurate (`docs/BENCHMARKS.md`: about two points more hits, the
+    /// position error's p95 from 0.30 to 0.33 px). Default `None`: edges never decide.
+    #[serde(default)]
+    pub edge_rescue_log10: Option<f64>,
+}
+
+fn default_edge_screened_candidates() -> usize {
+    100
 }
 
 impl Default for LocalizerConfig {
@@ -73,6 +96,9 @@ impl Default for LocalizerConfig {
             screened_candidates: 0,
             pooled_candidates: 1000,
             pooled_verifications: 0,
+            edges: EdgeConfig::default(),
+            edge_screened_candidates: default_edge_screened_candidates(),
+            edge_rescue_log10: None,
         }
     }
 }
@@ -81,12 +107,16 @@ impl LocalizerConfig {
     /// Checks ranges; errors name the field.
     pub fn validate(&self) -> Result<(), Error> {
         self.detector.validate()?;
+        self.edges.validate()?;
         let bad = |field: &'static str, value: f64| Err(Error::InvalidConfig { field, value });
         if self.max_bases == 0 || self.max_bases > 64 {
             return bad("max_bases", self.max_bases as f64);
         }
         if self.screened_candidates > 4096 {
             return bad("screened_candidates", self.screened_candidates as f64);
+        }
+        if self.edge_screened_candidates > 4096 {
+            return bad("edge_screened_candidates", self.edge_screened_candidates as f64);
         }
         let v = &self.vote;
         if !(v.feature_sigma_px.is_finite() && v.feature_sigma_px > 0.0) {
@@ -110,12 +140,16 @@ impl LocalizerConfig {
         if r.min_inliers < 3 {
             return bad("verify.min_inliers", r.min_inliers as f64);
         }
+        if let Some(t) = r.polish_tolerance_px.filter(|t| !(t.is_finite() && *t > 0.0)) {
+            return bad("verify.polish_tolerance_px", t);
+        }
         for (f, x) in [
             ("max_false_alarm_log10", self.max_false_alarm_log10),
             ("early_stop_log10", self.early_stop_log10),
             ("hypotheses_per_verification", self.hypotheses_per_verification),
             ("ambiguity_ratio", self.ambiguity_ratio),
             ("distinct_px", self.distinct_px),
+            ("edge_rescue_log10", self.edge_rescue_log10.unwrap_or(0.0)),
         ] {
             if !x.is_finite() {
                 return bad(f, x);
@@ -333,6 +367,8 @@ struct Scored {
     chance_log10: Option<f64>,
     /// The lattice repeats of this pose, once computed.
     repeats: Option<Vec<[f64; 4]>>,
+    /// log10 chance of its edge agreement by accident, once computed.
+    edge_chance_log10: Option<f64>,
 }
 
 impl<'m> Localizer<'m> {
@@ -401,6 +437,13 @@ impl<'m> Localizer<'m> {
         let eye_pts: Vec<[f64; 2]> = corners.iter().map(|c| [c.x as f64, c.y as f64]).collect();
         let eye_features =
             EyeFeatures::new(eye_pts, field)?.with_directions(corners.iter().map(|c| c.bisector as f64).collect());
+        let edges = match self.map.edges() {
+            Some(raster) => {
+                Some((raster, EyeEdges::new(&edge_samples(eye, &cfg.edges)?))).filter(|(_, e)| !e.is_empty())
+            }
+            None => None,
+        };
+        let mut edge_screening = if edges.is_some() { cfg.edge_screened_candidates } else { 0 };
         let [s_lo, s_hi] = self.map.index().config().scale_range;
         let reach = s_hi * (field.0 as f64).hypot(field.1 as f64) / 2.0;
         let filter = region.map(|r| self.map.index().region_filter(&r.grown(reach)));
@@ -408,7 +451,7 @@ impl<'m> Localizer<'m> {
         let coverage = screening.then(|| Coverage::new(&eye_features, cfg.verify.search_tolerance_px));
         let pooling = if cfg.pooled_verifications > 0 { cfg.pooled_candidates } else { 0 };
         let vote_cfg = VoteConfig {
-            max_candidates: cfg.vote.max_candidates.max(cfg.screened_candidates).max(pooling),
+            max_candidates: cfg.vote.max_candidates.max(cfg.screened_candidates).max(pooling).max(edge_screening),
             ..cfg.vote.clone()
         };
         // Candidates per vote that may be verified (the rest only feed the pool).
@@ -423,6 +466,8 @@ impl<'m> Localizer<'m> {
             for order in [(e1, e2), (e2, e1)] {
                 votes.clear();
                 pending.clear();
+                // The candidate whose pose lays the most edge samples on the map's edges.
+                let mut best_by_edges: Option<(usize, Pending)> = None;
                 self.map.index().vote(&corners, order, filter.as_deref(), &vote_cfg, &mut trace.stats, &mut votes);
                 any_candidate |= !votes.is_empty();
                 let top = votes.first().map_or(0, |v| v.votes);
@@ -446,6 +491,12 @@ impl<'m> Localizer<'m> {
                     let center = initial.apply(eye_center(field));
                     if cfg.pooled_verifications > 0 {
                         pool.push(PoolEntry { basis_rank: k, votes: v.votes, initial, center, map_basis: v.basis });
+                    }
+                    if let Some((raster, eye_edges)) = edges.as_ref().filter(|_| rank < edge_screening) {
+                        let to_beat = best_by_edges.as_ref().map_or(0, |(k, _)| *k);
+                        if let Some(k) = eye_edges.screen(raster, &initial, to_beat) {
+                            best_by_edges = Some((k, Pending { initial, center, hits: 0, basis: v.basis }));
+                        }
                     }
                     // Without screening, candidates far behind this basis's best are rarely
                     // right; they cost a verification each.
@@ -479,6 +530,11 @@ impl<'m> Localizer<'m> {
                     let floor = pending.first().map_or(0.0, |p| p.hits as f64 * SCREEN_FRACTION);
                     pending.retain(|p| p.hits as f64 >= floor);
                 }
+                if let Some((_, c)) = best_by_edges {
+                    if pending.iter().all(|p| dist(p.center, c.center) > SAME_POSE_PX) {
+                        pending.push(c);
+                    }
+                }
                 for c in &pending {
                     if scored.iter().any(|s| dist(s.center, c.center) <= SAME_POSE_PX) {
                         continue; // Verified by an earlier candidate of this vote.
@@ -505,7 +561,7 @@ impl<'m> Localizer<'m> {
                     self.verify_candidate(&c, k, &eye_features, prior, &mut scored);
                 }
             }
-            let answer = self.decide(&mut scored, trace.verifications, any_candidate, &eye_features);
+            let answer = self.decide(&mut scored, trace.verifications, any_candidate, &eye_features, edges.as_ref());
             // Stop early only on a pose that explains most of the eye-point: a shifted copy of
             // repeated structure can pass the chance test while explaining only part of it, and
             // the next bases may find the pose that explains it all.
@@ -513,6 +569,11 @@ impl<'m> Localizer<'m> {
                 && answer.found().is_some_and(|f| {
                     f.false_alarm_log10 <= cfg.early_stop_log10 && 2 * f.inliers >= eye_features.points().len()
                 });
+            // Edges screen for the eye-points whose votes rank no pose that holds; once one is
+            // found, vote order is enough.
+            if answer.found().is_some() {
+                edge_screening = 0;
+            }
             trace.answers.push(answer);
             if stop {
                 break;
@@ -556,7 +617,14 @@ impl<'m> Localizer<'m> {
             return;
         }
         let matches = h.inliers.iter().map(|&(e, m)| (eye.points()[e as usize], map_pts[m as usize])).collect();
-        scored.push(Scored { hypothesis: h, center, matches, chance_log10: None, repeats: None });
+        scored.push(Scored {
+            hypothesis: h,
+            center,
+            matches,
+            chance_log10: None,
+            repeats: None,
+            edge_chance_log10: None,
+        });
     }
 
     /// Poses that explain the eye-point as well as `best` does but elsewhere: the best pose
@@ -694,6 +762,7 @@ impl<'m> Localizer<'m> {
         verifications: usize,
         any_candidate: bool,
         eye: &EyeFeatures,
+        edges: Option<&(&EdgeRaster, EyeEdges)>,
     ) -> Localization {
         let cfg = &self.config;
         if scored.is_empty() {
@@ -714,8 +783,20 @@ impl<'m> Localizer<'m> {
         if scored[0].chance_log10.is_none() {
             scored[0].chance_log10 = Some(self.chance_by_accident(&scored[0], eye));
         }
+        let mut best_nfa = budget + scored[0].chance_log10.unwrap_or(0.0);
+        // Corners short of the threshold but well past chance: the edges may make up the rest.
+        let rescue = cfg.edge_rescue_log10.is_some_and(|floor| best_nfa <= floor);
+        if best_nfa > cfg.max_false_alarm_log10 && rescue {
+            if let Some((raster, eye_edges)) = edges {
+                let size = (self.map.width(), self.map.height());
+                let t = scored[0].hypothesis.transform;
+                let e = *scored[0]
+                    .edge_chance_log10
+                    .get_or_insert_with(|| eye_edges.evidence(raster, &t, size).chance_log10);
+                best_nfa += e;
+            }
+        }
         let best = &scored[0];
-        let best_nfa = budget + best.chance_log10.unwrap_or(0.0);
         if best_nfa > cfg.max_false_alarm_log10 {
             return Localization::NotFound(NotFoundReason::NotVerified {
                 best_inliers: best.hypothesis.inliers.len(),
@@ -743,21 +824,26 @@ impl<'m> Localizer<'m> {
             candidates.extend(repeats);
             return Localization::Ambiguous { candidates };
         }
-        let h = &best.hypothesis;
-        let t = h.transform;
-        Localization::Found(Found {
-            transform: t.to_array(),
-            center: best.center,
-            angle_deg: t.angle_deg(),
-            scale: t.scale(),
-            inliers: h.inliers.len(),
-            rms_px: h.rms_px,
-            bisector_shift_px: h.shift_px,
-            false_alarm_log10: best_nfa,
-            confidence: (1.0 - 10f64.powf(best_nfa)).clamp(0.0, 1.0),
-            matches: best.matches.clone(),
-        })
+        found(best, best_nfa)
     }
+}
+
+/// The answer `s`, with log10 expected false alarms `nfa`.
+fn found(s: &Scored, nfa: f64) -> Localization {
+    let h = &s.hypothesis;
+    let t = h.transform;
+    Localization::Found(Found {
+        transform: t.to_array(),
+        center: s.center,
+        angle_deg: t.angle_deg(),
+        scale: t.scale(),
+        inliers: h.inliers.len(),
+        rms_px: h.rms_px,
+        bisector_shift_px: h.shift_px,
+        false_alarm_log10: nfa,
+        confidence: (1.0 - 10f64.powf(nfa)).clamp(0.0, 1.0),
+        matches: s.matches.clone(),
+    })
 }
 
 /// How far a basis's two-point pose may stray from the final one in angle (degrees) and in

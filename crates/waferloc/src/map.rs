@@ -1,7 +1,10 @@
-//! The wafer map: its features, their geometric-hash index and a quadtree over their positions.
+//! The wafer map: its features, their geometric-hash index, a quadtree over their positions and,
+//! when built from pixels, its edge-orientation raster.
 
 use serde::{Deserialize, Serialize};
-use waferloc_features::{detect_corners_tiled, Corner, DetectorConfig, FeatureError, GrayImage};
+use waferloc_features::{
+    detect_corners_tiled, Corner, DetectorConfig, EdgeConfig, EdgeRaster, FeatureError, GrayImage,
+};
 use waferloc_hash::{HashIndex, IndexConfig};
 use waferloc_quadtree::{LinearQuadtree, Region, ZGrid};
 use waferloc_verify::Similarity;
@@ -19,11 +22,20 @@ pub struct MapConfig {
     pub index: IndexConfig,
     /// Map tiles are read this large (plus margins) while detecting, px. Default 1024.
     pub tile_px: u32,
+    /// Edges for the edge raster (maps built from pixels); the eye-points' must match
+    /// (`LocalizerConfig::edges`).
+    #[serde(default)]
+    pub edges: EdgeConfig,
 }
 
 impl Default for MapConfig {
     fn default() -> Self {
-        Self { detector: DetectorConfig::default(), index: IndexConfig::default(), tile_px: 1024 }
+        Self {
+            detector: DetectorConfig::default(),
+            index: IndexConfig::default(),
+            tile_px: 1024,
+            edges: EdgeConfig::default(),
+        }
     }
 }
 
@@ -31,6 +43,7 @@ impl MapConfig {
     /// Checks ranges; errors name the field.
     pub fn validate(&self) -> Result<(), Error> {
         self.detector.validate()?;
+        self.edges.validate()?;
         if self.tile_px > 1 << 16 {
             return Err(Error::InvalidConfig { field: "tile_px", value: self.tile_px as f64 });
         }
@@ -48,6 +61,9 @@ pub struct WaferMap {
     features: Vec<Corner>,
     index: HashIndex,
     tree: LinearQuadtree<u32>,
+    /// Which edge directions lie where (maps built from pixels; `None` from corners alone, whose
+    /// localization rests on corners only).
+    edges: Option<EdgeRaster>,
     /// Where the map's pixels can be read again (for pictures); `None` when built from a source
     /// the map cannot name.
     source: Option<MapSource>,
@@ -85,7 +101,8 @@ impl WaferMap {
     }
 
     /// Builds the map of a `width × height` image read tile by tile through `tile(x0, y0, w, h)`,
-    /// so that maps larger than memory can be built.
+    /// so that maps larger than memory can be built. Each tile read also adds its edges to the
+    /// map's edge raster.
     pub fn from_source<F>(
         width: u32,
         height: u32,
@@ -97,8 +114,16 @@ impl WaferMap {
         F: FnMut(u32, u32, u32, u32) -> Result<GrayImage, FeatureError>,
     {
         config.validate()?;
-        let features = detect_corners_tiled(width, height, config.tile_px.max(64), &config.detector, tile)?;
-        Self::from_features(width, height, pixel_size_um, config, features)
+        let mut tile = tile;
+        let mut edges = EdgeRaster::new(width, height);
+        let features =
+            detect_corners_tiled(width, height, config.tile_px.max(64), &config.detector, |x0, y0, w, h| {
+                let img = tile(x0, y0, w, h)?;
+                edges.add_tile(x0, y0, &img, &config.edges)?;
+                Ok(img)
+            })?;
+        let map = Self::from_features(width, height, pixel_size_um, config, features)?;
+        Ok(Self { edges: Some(edges), ..map })
     }
 
     /// Builds the map from corners already found (map px).
@@ -121,7 +146,17 @@ impl WaferMap {
             grid,
             features.iter().enumerate().map(|(i, c)| ([c.x as f64, c.y as f64], i as u32)).collect(),
         );
-        Ok(Self { width, height, pixel_size_um, config: config.clone(), features, index, tree, source: None })
+        Ok(Self {
+            width,
+            height,
+            pixel_size_um,
+            config: config.clone(),
+            features,
+            index,
+            tree,
+            edges: None,
+            source: None,
+        })
     }
 
     /// The index, for the map file to put back the code it stores apart.
@@ -144,6 +179,9 @@ impl WaferMap {
         }
         if self.tree.payloads().any(|&i| i as usize >= self.features.len()) {
             return Err("the quadtree names a feature that does not exist".into());
+        }
+        if let Some(edges) = &self.edges {
+            edges.check(self.width, self.height)?;
         }
         Ok(())
     }
@@ -186,6 +224,11 @@ impl WaferMap {
     /// The hash index.
     pub fn index(&self) -> &HashIndex {
         &self.index
+    }
+
+    /// The edge raster, when the map was built from pixels.
+    pub fn edges(&self) -> Option<&EdgeRaster> {
+        self.edges.as_ref()
     }
 
     /// Map feature positions and bisectors under the footprint of a `field` placed by `eye_to_map`, with a

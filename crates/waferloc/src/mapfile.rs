@@ -27,7 +27,7 @@ use crate::map::WaferMap;
 /// The first eight bytes of every map file.
 pub const MAGIC: [u8; 8] = *b"WFLOCMAP";
 /// The format version this build reads and writes.
-pub const FORMAT_VERSION: u32 = 5;
+pub const FORMAT_VERSION: u32 = 6;
 const HEADER: usize = 8 + 4 + 8 + 4;
 
 /// What can go wrong reading or writing a map file. Every variant names the file.
@@ -315,6 +315,8 @@ mod tests {
         let back = WaferMap::from_bytes(&bytes, Path::new("m.wlm")).unwrap();
         assert_eq!(back.to_bytes().unwrap(), bytes);
         assert_eq!(back.features(), map.features());
+        assert!(map.edges().is_some_and(|e| e.edge_fraction() > 0.0));
+        assert_eq!(back.edges(), map.edges());
         // And through a file, whose code is used where it lies in its mapping.
         let file = std::env::temp_dir().join(format!("waferloc-mapfile-{}.wlm", std::process::id()));
         map.save(&file).unwrap();

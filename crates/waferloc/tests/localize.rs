@@ -118,6 +118,14 @@ fn degenerate_eye_points_are_not_found_and_bad_settings_are_errors() {
     assert!(Localizer::new(&map, bad).is_err());
     let bad = LocalizerConfig { max_bases: 0, ..LocalizerConfig::default() };
     assert!(Localizer::new(&map, bad).is_err());
+    let bad = LocalizerConfig { edge_rescue_log10: Some(f64::NAN), ..LocalizerConfig::default() };
+    assert!(Localizer::new(&map, bad).is_err());
+    let mut bad = LocalizerConfig::default();
+    bad.verify.polish_tolerance_px = Some(-1.0);
+    assert!(Localizer::new(&map, bad).is_err());
+    let mut bad = LocalizerConfig::default();
+    bad.edges.cell_px = 0;
+    assert!(Localizer::new(&map, bad).is_err());
     let img = eye(&w, 0).0;
     assert!(loc.localize_in(&img, Region::new(f64::NAN, 0.0, 1.0, 1.0)).is_err());
 }

@@ -1,0 +1,396 @@
+//! Edge evidence beyond corners: an eye-point's edge samples and a map's edge-orientation raster.
+//!
+//! Corners are sparse: a view of pads, marks or faded layers may keep a dozen, too few to tell a
+//! pose from chance. Edges are dense and survive where corners do not. Both sides use the
+//! gradient of the Gaussian-smoothed image, and its direction modulo 180° (polarity-free, so a
+//! contrast inversion changes nothing; a monotone contrast change moves no edge):
+//! - the eye-point keeps one [`EdgeSample`] per 4-px cell, its strongest gradient when that is
+//!   an edge ([`edge_samples`]);
+//! - the map keeps, per 2 × 2-px cell, which of [`ORIENTATION_BINS`] directions its edge pixels
+//!   within a pixel of the cell take ([`EdgeRaster`], one byte per cell).
+//!
+//! A pose then says where each eye sample falls on the map and which direction it should have
+//! there; [`EdgeRaster::agrees`] answers whether it does, in one look-up.
+//!
+//! An edge pixel is a ridge of the gradient magnitude across the edge (non-maximum suppression,
+//! as Canny's) whose magnitude reaches `relative_threshold` of the image's (or map tile's) 98th
+//! percentile of ridge magnitudes: relative, so it serves every contrast.
+
+use serde::{Deserialize, Serialize};
+
+use crate::image::{gaussian_kernel, separable_blur, GrayImage};
+use crate::FeatureError;
+
+/// Directions of the raster, over 180°.
+pub const ORIENTATION_BINS: u32 = 8;
+
+/// The raster's cell side, map px.
+pub const RASTER_CELL_PX: u32 = 2;
+
+/// How edges are found.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EdgeConfig {
+    /// Gaussian smoothing before the gradient, px. Default 1.0.
+    pub sigma_px: f32,
+    /// An edge's gradient magnitude is at least this fraction of the 98th percentile. Default 0.3.
+    pub relative_threshold: f32,
+    /// One sample at most per cell of this side (the cell's strongest gradient), eye px: samples
+    /// this far apart along an edge are not one measurement repeated. Default 4.
+    pub cell_px: u32,
+}
+
+impl Default for EdgeConfig {
+    fn default() -> Self {
+        Self { sigma_px: 1.0, relative_threshold: 0.3, cell_px: 4 }
+    }
+}
+
+impl EdgeConfig {
+    /// Checks ranges; errors name the field.
+    pub fn validate(&self) -> Result<(), FeatureError> {
+        let bad = |field: &'static str, value: f64| Err(FeatureError::InvalidConfig { field, value });
+        if !(self.sigma_px.is_finite() && self.sigma_px > 0.0 && self.sigma_px <= 16.0) {
+            return bad("edges.sigma_px", self.sigma_px as f64);
+        }
+        if !(self.relative_threshold.is_finite() && self.relative_threshold > 0.0 && self.relative_threshold <= 1.0) {
+            return bad("edges.relative_threshold", self.relative_threshold as f64);
+        }
+        if !(1..=64).contains(&self.cell_px) {
+            return bad("edges.cell_px", self.cell_px as f64);
+        }
+        Ok(())
+    }
+}
+
+/// A point on an edge of the eye-point. Plain data.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EdgeSample {
+    /// x, px (pixel centres at integers).
+    pub x: f32,
+    /// y, px.
+    pub y: f32,
+    /// The gradient's direction modulo 180°, radians in `[0, π)`.
+    pub orientation: f32,
+}
+
+/// The gradient of `img` smoothed by `sigma` (central differences), where it is a ridge across
+/// the edge (its squared magnitude at least that of both neighbours along the gradient, to the
+/// nearest of four directions): edges one pixel wide. Zero elsewhere and within two pixels of
+/// the border.
+struct Ridges {
+    gx: Vec<f32>,
+    gy: Vec<f32>,
+    /// Squared magnitude on the ridges, zero elsewhere.
+    ridge2: Vec<f32>,
+}
+
+impl Ridges {
+    fn new(img: &GrayImage, sigma: f32) -> Self {
+        let (w, h) = (img.width() as usize, img.height() as usize);
+        let smooth = separable_blur(img.pixels(), w, h, &gaussian_kernel(sigma));
+        let mut gx = vec![0f32; w * h];
+        let mut gy = vec![0f32; w * h];
+        let mut m2 = vec![0f32; w * h];
+        for y in 1..h.saturating_sub(1) {
+            for x in 1..w - 1 {
+                let i = y * w + x;
+                gx[i] = smooth[i + 1] - smooth[i - 1];
+                gy[i] = smooth[i + w] - smooth[i - w];
+                m2[i] = gx[i] * gx[i] + gy[i] * gy[i];
+            }
+        }
+        // tan 22.5°: beyond it on either side of an axis, the gradient is nearer a diagonal.
+        const TAN_22_5: f32 = 0.414_213_56;
+        let mut ridge2 = vec![0f32; w * h];
+        for y in 2..h.saturating_sub(2) {
+            for x in 2..w - 2 {
+                let i = y * w + x;
+                let (ax, ay) = (gx[i].abs(), gy[i].abs());
+                let step = if ay <= TAN_22_5 * ax {
+                    1
+                } else if ax <= TAN_22_5 * ay {
+                    w
+                } else if (gx[i] > 0.0) == (gy[i] > 0.0) {
+                    w + 1
+                } else {
+                    w - 1
+                };
+                let m = m2[i];
+                if m > 0.0 && m >= m2[i - step] && m > m2[i + step] {
+                    ridge2[i] = m;
+                }
+            }
+        }
+        Self { gx, gy, ridge2 }
+    }
+
+    /// The gradient's direction modulo 180° at pixel `i`, radians in `[0, π)`.
+    fn orientation(&self, i: usize) -> f32 {
+        self.gy[i].atan2(self.gx[i]).rem_euclid(std::f32::consts::PI)
+    }
+
+    /// The squared magnitude an edge must reach: `relative_threshold`² of the 98th percentile
+    /// of the ridges' squared magnitudes (read on every third pixel); infinite without ridges.
+    fn threshold2(&self, cfg: &EdgeConfig) -> f32 {
+        let mut sample: Vec<f32> = self.ridge2.iter().step_by(3).copied().filter(|&m| m > 0.0).collect();
+        if sample.is_empty() {
+            return f32::INFINITY;
+        }
+        let k = (sample.len() - 1) * 98 / 100;
+        let p98 = *sample.select_nth_unstable_by(k, f32::total_cmp).1;
+        (cfg.relative_threshold * cfg.relative_threshold * p98).max(f32::MIN_POSITIVE)
+    }
+}
+
+/// The eye-point's edge samples: in each `cell_px` square, its strongest edge pixel (a ridge of
+/// the gradient magnitude above the threshold). Row by row of cells; none within two pixels of
+/// the border.
+///
+/// # Runtime
+/// O(w·h): one blur and one gradient.
+///
+/// ```
+/// use waferloc_features::{edge_samples, EdgeConfig, GrayImage};
+/// // A vertical step: every sample lies on it, its gradient horizontal.
+/// let px: Vec<f32> = (0..64 * 64).map(|i| if i % 64 < 32 { 10.0 } else { 200.0 }).collect();
+/// let edges = edge_samples(&GrayImage::new(64, 64, px).unwrap(), &EdgeConfig::default()).unwrap();
+/// assert!(!edges.is_empty());
+/// assert!(edges.iter().all(|e| (e.x - 31.5).abs() <= 1.0 && e.orientation.abs() < 1e-3));
+/// ```
+pub fn edge_samples(img: &GrayImage, cfg: &EdgeConfig) -> Result<Vec<EdgeSample>, FeatureError> {
+    cfg.validate()?;
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    if w < 3 || h < 3 {
+        return Ok(Vec::new());
+    }
+    let ridges = Ridges::new(img, cfg.sigma_px);
+    let t = ridges.threshold2(cfg);
+    let cell = cfg.cell_px as usize;
+    let mut out = Vec::new();
+    for cy in (1..h - 1).step_by(cell) {
+        for cx in (1..w - 1).step_by(cell) {
+            let mut best = (t, usize::MAX);
+            for y in cy..(cy + cell).min(h - 1) {
+                for x in cx..(cx + cell).min(w - 1) {
+                    let m = ridges.ridge2[y * w + x];
+                    if m >= best.0 {
+                        best = (m, y * w + x);
+                    }
+                }
+            }
+            if best.1 != usize::MAX {
+                let i = best.1;
+                out.push(EdgeSample { x: (i % w) as f32, y: (i / w) as f32, orientation: ridges.orientation(i) });
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// The orientation bin of a direction modulo 180° (radians).
+fn bin_of(orientation: f64) -> u32 {
+    let b = (orientation.rem_euclid(std::f64::consts::PI) / std::f64::consts::PI * ORIENTATION_BINS as f64) as u32;
+    b.min(ORIENTATION_BINS - 1)
+}
+
+/// A direction modulo 180° (radians) in bin units, `[0, ORIENTATION_BINS)`: what
+/// [`accepted_bins_at`] takes, so that turning a direction is one addition.
+pub fn bin_position(orientation: f64) -> f32 {
+    let x = (orientation.rem_euclid(std::f64::consts::PI) / std::f64::consts::PI * ORIENTATION_BINS as f64) as f32;
+    if x >= ORIENTATION_BINS as f32 {
+        0.0
+    } else {
+        x
+    }
+}
+
+/// The bins a direction at bin position `x` agrees with: its own and the nearer neighbour, so
+/// any direction within half a bin (11.25°) agrees, and none more than 1.5 bins off. `x` may
+/// lie anywhere in `[-ORIENTATION_BINS, 2·ORIENTATION_BINS)` (a bin position plus a turn).
+#[inline]
+pub fn accepted_bins_at(x: f32) -> u8 {
+    let n = ORIENTATION_BINS as f32;
+    let x = if x < 0.0 {
+        x + n
+    } else if x >= n {
+        x - n
+    } else {
+        x
+    };
+    let b = (x as u32).min(ORIENTATION_BINS - 1);
+    let near =
+        if x - b as f32 >= 0.5 { (b + 1) % ORIENTATION_BINS } else { (b + ORIENTATION_BINS - 1) % ORIENTATION_BINS };
+    (1u8 << b) | (1u8 << near)
+}
+
+/// [`accepted_bins_at`] of a direction modulo 180° (radians).
+pub fn accepted_bins(orientation: f64) -> u8 {
+    accepted_bins_at(bin_position(orientation))
+}
+
+/// A map's edges: per 2 × 2-px cell, a bit per direction bin that some edge pixel within one
+/// pixel of the cell has. Built tile by tile ([`EdgeRaster::add_tile`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EdgeRaster {
+    cells_x: u32,
+    cells_y: u32,
+    masks: Vec<u8>,
+}
+
+impl EdgeRaster {
+    /// An empty raster (no edges) over a `width × height`-px map.
+    pub fn new(width: u32, height: u32) -> Self {
+        let (cells_x, cells_y) = (width.div_ceil(RASTER_CELL_PX), height.div_ceil(RASTER_CELL_PX));
+        Self { cells_x, cells_y, masks: vec![0; cells_x as usize * cells_y as usize] }
+    }
+
+    /// Adds the edges of `tile`, whose top-left pixel is the map's `(x0, y0)`. Tiles may overlap
+    /// (a cell keeps every direction any tile found there); each finds its own threshold.
+    ///
+    /// # Runtime
+    /// O(tile pixels).
+    pub fn add_tile(&mut self, x0: u32, y0: u32, tile: &GrayImage, cfg: &EdgeConfig) -> Result<(), FeatureError> {
+        cfg.validate()?;
+        let (w, h) = (tile.width() as usize, tile.height() as usize);
+        if w < 3 || h < 3 {
+            return Ok(());
+        }
+        let ridges = Ridges::new(tile, cfg.sigma_px);
+        let t = ridges.threshold2(cfg);
+        let c = RASTER_CELL_PX as i64;
+        for y in 1..h - 1 {
+            for x in 1..w - 1 {
+                let i = y * w + x;
+                if ridges.ridge2[i] < t {
+                    continue;
+                }
+                let bit = 1u8 << bin_of(ridges.orientation(i) as f64);
+                let (mx, my) = (x0 as i64 + x as i64, y0 as i64 + y as i64);
+                let (cx0, cx1) = (((mx - 1) / c).max(0), ((mx + 1) / c).min(self.cells_x as i64 - 1));
+                let (cy0, cy1) = (((my - 1) / c).max(0), ((my + 1) / c).min(self.cells_y as i64 - 1));
+                for cy in cy0..=cy1 {
+                    for cx in cx0..=cx1 {
+                        self.masks[(cy * self.cells_x as i64 + cx) as usize] |= bit;
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The direction bits at map point `p` (px); 0 outside the map.
+    #[inline]
+    pub fn mask_at(&self, p: [f64; 2]) -> u8 {
+        let c = RASTER_CELL_PX as f64;
+        let (x, y) = ((p[0] + 0.5) / c, (p[1] + 0.5) / c);
+        if !(x >= 0.0 && y >= 0.0 && x < self.cells_x as f64 && y < self.cells_y as f64) {
+            return 0;
+        }
+        self.masks[y as usize * self.cells_x as usize + x as usize]
+    }
+
+    /// True when the map has an edge of direction `orientation` (radians, modulo 180°) at `p`.
+    pub fn agrees(&self, p: [f64; 2], orientation: f64) -> bool {
+        self.mask_at(p) & accepted_bins(orientation) != 0
+    }
+
+    /// The fraction of cells holding any edge.
+    pub fn edge_fraction(&self) -> f64 {
+        self.masks.iter().filter(|&&m| m != 0).count() as f64 / self.masks.len().max(1) as f64
+    }
+
+    /// Bytes held.
+    pub fn bytes(&self) -> usize {
+        self.masks.len()
+    }
+
+    /// Checks that the cells cover a `width × height` map (for a raster read from a file).
+    pub fn check(&self, width: u32, height: u32) -> Result<(), String> {
+        let want = Self::new(width, height);
+        if (self.cells_x, self.cells_y) != (want.cells_x, want.cells_y) || self.masks.len() != want.masks.len() {
+            return Err(format!("edge raster of {} × {} cells does not fit the map", self.cells_x, self.cells_y));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn square(side: u32, lo: f32, hi: f32) -> GrayImage {
+        let px = (0..side * side)
+            .map(|i| {
+                let (x, y) = (i % side, i / side);
+                if (side / 4..3 * side / 4).contains(&x) && (side / 4..3 * side / 4).contains(&y) {
+                    hi
+                } else {
+                    lo
+                }
+            })
+            .collect();
+        GrayImage::new(side, side, px).unwrap()
+    }
+
+    #[test]
+    fn samples_ignore_polarity_and_contrast() {
+        let cfg = EdgeConfig::default();
+        let a = edge_samples(&square(64, 20.0, 200.0), &cfg).unwrap();
+        let b = edge_samples(&square(64, 200.0, 20.0), &cfg).unwrap();
+        let c = edge_samples(&square(64, 40.0, 60.0), &cfg).unwrap();
+        assert!(a.len() >= 24, "{} samples", a.len());
+        assert_eq!(a.len(), b.len());
+        assert_eq!(a.len(), c.len());
+        for (p, q) in a.iter().zip(&b) {
+            assert_eq!((p.x, p.y), (q.x, q.y));
+            assert!((p.orientation - q.orientation).abs() < 1e-4);
+        }
+    }
+
+    #[test]
+    fn the_raster_agrees_with_the_samples_of_its_own_image() {
+        let img = square(64, 20.0, 200.0);
+        let cfg = EdgeConfig::default();
+        let mut raster = EdgeRaster::new(64, 64);
+        raster.add_tile(0, 0, &img, &cfg).unwrap();
+        let samples = edge_samples(&img, &cfg).unwrap();
+        assert!(samples.iter().all(|s| raster.agrees([s.x as f64, s.y as f64], s.orientation as f64)));
+        // Turned by 90°, only samples at the square's corners, where both directions meet, agree;
+        // off the square's outline, none.
+        let turned = std::f64::consts::FRAC_PI_2;
+        let near_corner =
+            |s: &EdgeSample| [s.x, s.y].iter().all(|&v| (v - 15.5).abs() <= 4.5 || (v - 47.5).abs() <= 4.5);
+        assert!(samples
+            .iter()
+            .all(|s| near_corner(s) || !raster.agrees([s.x as f64, s.y as f64], s.orientation as f64 + turned)));
+        assert!(!raster.agrees([32.0, 32.0], 0.0));
+        assert_eq!(raster.mask_at([-5.0, 3.0]), 0);
+        assert_eq!(raster.mask_at([64.5, 3.0]), 0);
+    }
+
+    #[test]
+    fn tiles_build_the_raster_of_the_whole() {
+        let img = square(96, 20.0, 200.0);
+        let cfg = EdgeConfig::default();
+        let mut whole = EdgeRaster::new(96, 96);
+        whole.add_tile(0, 0, &img, &cfg).unwrap();
+        let mut tiled = EdgeRaster::new(96, 96);
+        for (x0, y0) in [(0, 0), (40, 0), (0, 40), (40, 40)] {
+            tiled.add_tile(x0, y0, &img.crop(x0 as i64, y0 as i64, 56, 56), &cfg).unwrap();
+        }
+        let differ = whole.masks.iter().zip(&tiled.masks).filter(|(a, b)| a != b).count();
+        assert!(differ <= 8, "{differ} cells differ");
+    }
+
+    #[test]
+    fn accepted_bins_cover_half_a_bin_each_side() {
+        let step = std::f64::consts::PI / ORIENTATION_BINS as f64;
+        for k in 0..200 {
+            let o = k as f64 * std::f64::consts::PI / 200.0;
+            let m = accepted_bins(o);
+            assert_eq!(m.count_ones(), 2);
+            assert!(m & (1 << bin_of(o + 0.49 * step)) != 0 && m & (1 << bin_of(o - 0.49 * step)) != 0);
+            assert!(m & (1 << bin_of(o + std::f64::consts::FRAC_PI_2)) == 0);
+        }
+    }
+}

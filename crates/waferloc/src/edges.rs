@@ -1,0 +1,211 @@
+//! Edge evidence for a pose: how many of the eye-point's edge samples land, under the pose, on a
+//! map edge of the same direction, against how many land so at poses that are wrong.
+//!
+//! The chance model is measured, not assumed: samples along one edge agree or disagree together
+//! (a pose that lays an eye edge onto a parallel map edge matches all of it), so a Binomial over
+//! samples would be far too confident. Instead the same eye-point is scored at [`NULL_POSES`]
+//! poses of the same rotation and scale, spread over the map on a fixed Halton sequence; the
+//! pose's excess over their mean, in their standard deviations, is read as a Gaussian tail. This
+//! is the weaker of the two tests (the tail of a measured spread, not an exact count), so the
+//! localizer uses it only beside the corners' test, never alone.
+
+use waferloc_features::{accepted_bins_at, bin_position, EdgeRaster, EdgeSample, ORIENTATION_BINS};
+use waferloc_verify::Similarity;
+
+/// Wrong poses scored for the spread of chance agreement.
+pub(crate) const NULL_POSES: usize = 48;
+
+/// Samples read at most when a candidate is screened, and when a pose is tested.
+const SCREEN_SAMPLES: usize = 48;
+const TEST_SAMPLES: usize = 1024;
+
+/// The eye-point's edge samples, and the evenly spread subsets that screening and the test read:
+/// positions (eye px) and directions in bin units ([`bin_position`]).
+pub(crate) struct EyeEdges {
+    screen: Vec<([f64; 2], f32)>,
+    test: Vec<([f64; 2], f32)>,
+}
+
+/// What the edges say about one pose.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct EdgeEvidence {
+    /// Samples tested, and of them those that agree.
+    pub samples: usize,
+    pub agreeing: usize,
+    /// Mean and standard deviation of the agreeing samples at the wrong poses.
+    pub null_mean: f64,
+    pub null_sd: f64,
+    /// log10 of the chance of this much agreement at a wrong pose (≤ 0).
+    pub chance_log10: f64,
+}
+
+impl EyeEdges {
+    pub(crate) fn new(samples: &[EdgeSample]) -> Self {
+        let subset = |n: usize| -> Vec<([f64; 2], f32)> {
+            let step = samples.len().div_ceil(n.max(1)).max(1);
+            samples
+                .iter()
+                .step_by(step)
+                .map(|s| ([s.x as f64, s.y as f64], bin_position(s.orientation as f64)))
+                .collect()
+        };
+        Self { screen: subset(SCREEN_SAMPLES), test: subset(TEST_SAMPLES) }
+    }
+
+    /// True when there are too few samples to say anything.
+    pub(crate) fn is_empty(&self) -> bool {
+        self.test.len() < 16
+    }
+
+    /// Of the screening subset, how many agree with the map under `eye_to_map`, when more than
+    /// `to_beat` do (`None` as soon as that cannot be).
+    pub(crate) fn screen(&self, raster: &EdgeRaster, eye_to_map: &Similarity, to_beat: usize) -> Option<usize> {
+        agreeing(&self.screen, raster, eye_to_map, to_beat)
+    }
+
+    /// The test of `eye_to_map` on a `map_size` map: its agreement against that of wrong poses.
+    pub(crate) fn evidence(&self, raster: &EdgeRaster, eye_to_map: &Similarity, map_size: (u32, u32)) -> EdgeEvidence {
+        let k = agreeing(&self.test, raster, eye_to_map, 0).unwrap_or(0);
+        let null: Vec<f64> = (0..NULL_POSES)
+            .map(|i| {
+                let c = [halton(i + 1, 2) * map_size.0 as f64, halton(i + 1, 3) * map_size.1 as f64];
+                // The same rotation and scale, the eye-point's origin moved to `c`.
+                let t = Similarity { tx: c[0], ty: c[1], ..*eye_to_map };
+                agreeing(&self.test, raster, &t, 0).unwrap_or(0) as f64
+            })
+            .collect();
+        let mean = null.iter().sum::<f64>() / null.len() as f64;
+        let var = null.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / (null.len() - 1) as f64;
+        // A floor on the spread: Poisson's, and one sample.
+        let sd = var.sqrt().max(mean.sqrt()).max(1.0);
+        let z = (k as f64 - mean) / sd;
+        EdgeEvidence {
+            samples: self.test.len(),
+            agreeing: k,
+            null_mean: mean,
+            null_sd: sd,
+            chance_log10: gaussian_tail_log10(z),
+        }
+    }
+}
+
+/// How many of `samples` agree with the map under `eye_to_map`, when more than `to_beat` do;
+/// `None` as soon as the samples left cannot lift the count above it.
+fn agreeing(
+    samples: &[([f64; 2], f32)],
+    raster: &EdgeRaster,
+    eye_to_map: &Similarity,
+    to_beat: usize,
+) -> Option<usize> {
+    let turn = (eye_to_map.b.atan2(eye_to_map.a) / std::f64::consts::PI * ORIENTATION_BINS as f64) as f32;
+    let mut count = 0;
+    for (left, (p, x)) in (1..=samples.len()).rev().zip(samples) {
+        if count + left <= to_beat {
+            return None;
+        }
+        count += (raster.mask_at(eye_to_map.apply(*p)) & accepted_bins_at(x + turn) != 0) as usize;
+    }
+    (count > to_beat || to_beat == 0).then_some(count)
+}
+
+/// The `i`-th element of the Halton sequence in `base`, in `[0, 1)`.
+fn halton(mut i: usize, base: usize) -> f64 {
+    let (mut f, mut r) = (1.0, 0.0);
+    while i > 0 {
+        f /= base as f64;
+        r += f * (i % base) as f64;
+        i /= base;
+    }
+    r
+}
+
+/// log10 of the upper tail of the standard normal, `P[Z ≥ z]`; 0 for `z ≤ 0`.
+pub(crate) fn gaussian_tail_log10(z: f64) -> f64 {
+    if z.is_nan() || z <= 0.0 {
+        return 0.0;
+    }
+    let ln_q = if z < 5.0 {
+        // Abramowitz & Stegun 7.1.26 for erfc(z/√2), relative error under 1e-6 here.
+        let x = z / std::f64::consts::SQRT_2;
+        let t = 1.0 / (1.0 + 0.327_591_1 * x);
+        let poly =
+            t * (0.254_829_592 + t * (-0.284_496_736 + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
+        (0.5 * poly).ln() - x * x
+    } else {
+        // The asymptotic series: Q(z) = φ(z)/z · (1 − 1/z² + 3/z⁴ − …).
+        let z2 = z * z;
+        -0.5 * z2 - (z * (2.0 * std::f64::consts::PI).sqrt()).ln() + (1.0 - 1.0 / z2 + 3.0 / (z2 * z2)).ln()
+    };
+    (ln_q / std::f64::consts::LN_10).min(0.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use waferloc_features::{edge_samples, EdgeConfig, GrayImage};
+
+    #[test]
+    fn gaussian_tail_matches_known_values() {
+        for (z, q) in [(1.0, 0.158_655_25), (3.0, 1.349_898e-3), (5.0, 2.866_516e-7), (8.0, 6.220_961e-16)] {
+            let got = gaussian_tail_log10(z);
+            assert!((got - f64::log10(q)).abs() < 2e-3, "z = {z}: {got} against {}", q.log10());
+        }
+        // Continuous where the two formulas meet, and never positive.
+        assert!((gaussian_tail_log10(4.999_999) - gaussian_tail_log10(5.000_001)).abs() < 1e-3);
+        assert_eq!(gaussian_tail_log10(-2.0), 0.0);
+        assert_eq!(gaussian_tail_log10(f64::NAN), 0.0);
+    }
+
+    #[test]
+    fn halton_points_are_spread() {
+        let xs: Vec<f64> = (1..=NULL_POSES).map(|i| halton(i, 2)).collect();
+        assert!(xs.iter().all(|x| (0.0..1.0).contains(x)));
+        for q in 0..4 {
+            let n = xs.iter().filter(|&&x| (x * 4.0) as usize == q).count();
+            assert_eq!(n, NULL_POSES / 4);
+        }
+    }
+
+    /// A map of scattered rectangles, an eye-point cut from it, and its edges.
+    fn scene() -> (EdgeRaster, EyeEdges, (u32, u32)) {
+        let (w, h) = (512u32, 512u32);
+        let mut px = vec![30.0f32; (w * h) as usize];
+        let mut s = 7u64;
+        for _ in 0..60 {
+            let mut r = |m: u32| {
+                s = s.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+                ((s >> 33) % m as u64) as u32
+            };
+            let (x0, y0, rw, rh) = (r(w - 60), r(h - 60), 8 + r(50), 8 + r(50));
+            for y in y0..y0 + rh {
+                for x in x0..x0 + rw {
+                    px[(y * w + x) as usize] = 200.0;
+                }
+            }
+        }
+        let map = GrayImage::new(w, h, px).unwrap();
+        let cfg = EdgeConfig::default();
+        let mut raster = EdgeRaster::new(w, h);
+        raster.add_tile(0, 0, &map, &cfg).unwrap();
+        let eye = map.crop(100, 140, 128, 128);
+        (raster, EyeEdges::new(&edge_samples(&eye, &cfg).unwrap()), (w, h))
+    }
+
+    #[test]
+    fn the_true_pose_stands_out_and_a_wrong_one_does_not() {
+        let (raster, eye, size) = scene();
+        assert!(!eye.is_empty());
+        let truth = Similarity { a: 1.0, b: 0.0, tx: 100.0, ty: 140.0 };
+        let at_truth = eye.evidence(&raster, &truth, size);
+        assert_eq!(at_truth.agreeing, at_truth.samples);
+        assert!(at_truth.chance_log10 < -6.0, "{at_truth:?}");
+        let wrong = Similarity { tx: 300.0, ty: 20.0, ..truth };
+        let elsewhere = eye.evidence(&raster, &wrong, size);
+        assert!(elsewhere.chance_log10 > -3.0, "{elsewhere:?}");
+        let all = eye.screen(&raster, &truth, 0).unwrap();
+        assert!(eye.screen(&raster, &wrong, 0).unwrap() < all / 2);
+        // A bound that the pose cannot beat ends the count; one it can, does not.
+        assert_eq!(eye.screen(&raster, &wrong, all), None);
+        assert_eq!(eye.screen(&raster, &truth, all - 1), Some(all));
+    }
+}
