@@ -244,12 +244,13 @@ impl EdgeRaster {
         Self { cells_x, cells_y, masks: vec![0; cells_x as usize * cells_y as usize] }
     }
 
-    /// Adds the edges of `tile`, whose top-left pixel is the map's `(x0, y0)`. Tiles may overlap
-    /// (a cell keeps every direction any tile found there); each finds its own threshold.
+    /// Adds the edges of `tile`, whose top-left pixel is the map's `(x0, y0)` (which may lie off
+    /// the map: what falls outside it is dropped). Tiles may overlap (a cell keeps every
+    /// direction any tile found there); each finds its own threshold.
     ///
     /// # Runtime
     /// O(tile pixels).
-    pub fn add_tile(&mut self, x0: u32, y0: u32, tile: &GrayImage, cfg: &EdgeConfig) -> Result<(), FeatureError> {
+    pub fn add_tile(&mut self, x0: i64, y0: i64, tile: &GrayImage, cfg: &EdgeConfig) -> Result<(), FeatureError> {
         cfg.validate()?;
         let (w, h) = (tile.width() as usize, tile.height() as usize);
         if w < 3 || h < 3 {
@@ -265,9 +266,10 @@ impl EdgeRaster {
                     continue;
                 }
                 let bit = 1u8 << bin_of(ridges.orientation(i) as f64);
-                let (mx, my) = (x0 as i64 + x as i64, y0 as i64 + y as i64);
-                let (cx0, cx1) = (((mx - 1) / c).max(0), ((mx + 1) / c).min(self.cells_x as i64 - 1));
-                let (cy0, cy1) = (((my - 1) / c).max(0), ((my + 1) / c).min(self.cells_y as i64 - 1));
+                let (mx, my) = (x0 + x as i64, y0 + y as i64);
+                // The cells within a pixel of it (none when it lies off the map).
+                let (cx0, cx1) = ((mx - 1).div_euclid(c).max(0), (mx + 1).div_euclid(c).min(self.cells_x as i64 - 1));
+                let (cy0, cy1) = ((my - 1).div_euclid(c).max(0), (my + 1).div_euclid(c).min(self.cells_y as i64 - 1));
                 for cy in cy0..=cy1 {
                     for cx in cx0..=cx1 {
                         self.masks[(cy * self.cells_x as i64 + cx) as usize] |= bit;
@@ -376,10 +378,22 @@ mod tests {
         whole.add_tile(0, 0, &img, &cfg).unwrap();
         let mut tiled = EdgeRaster::new(96, 96);
         for (x0, y0) in [(0, 0), (40, 0), (0, 40), (40, 40)] {
-            tiled.add_tile(x0, y0, &img.crop(x0 as i64, y0 as i64, 56, 56), &cfg).unwrap();
+            tiled.add_tile(x0, y0, &img.crop(x0, y0, 56, 56), &cfg).unwrap();
         }
         let differ = whole.masks.iter().zip(&tiled.masks).filter(|(a, b)| a != b).count();
         assert!(differ <= 8, "{differ} cells differ");
+        // A tile laid partly off the map adds what lies on it, and only that.
+        let mut shifted = EdgeRaster::new(96, 96);
+        shifted.add_tile(-40, -40, &img, &cfg).unwrap();
+        for (i, &m) in shifted.masks.iter().enumerate() {
+            let (cx, cy) = (i % 48, i / 48);
+            let want = whole.mask_at([(2 * cx + 80) as f64, (2 * cy + 80) as f64]);
+            if cx < 7 && cy < 7 && cx > 0 && cy > 0 {
+                assert_eq!(m, want, "cell ({cx}, {cy})");
+            } else if cx >= 30 || cy >= 30 {
+                assert_eq!(m, 0, "cell ({cx}, {cy})");
+            }
+        }
     }
 
     #[test]

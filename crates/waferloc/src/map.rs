@@ -119,11 +119,15 @@ impl WaferMap {
         let features =
             detect_corners_tiled(width, height, config.tile_px.max(64), &config.detector, |x0, y0, w, h| {
                 let img = tile(x0, y0, w, h)?;
-                edges.add_tile(x0, y0, &img, &config.edges)?;
+                edges.add_tile(x0.into(), y0.into(), &img, &config.edges)?;
                 Ok(img)
             })?;
-        let map = Self::from_features(width, height, pixel_size_um, config, features)?;
-        Ok(Self { edges: Some(edges), ..map })
+        Ok(Self::from_features(width, height, pixel_size_um, config, features)?.with_edges(edges))
+    }
+
+    /// The map with `edges` as its edge raster (which must cover it).
+    pub(crate) fn with_edges(self, edges: EdgeRaster) -> Self {
+        Self { edges: Some(edges), ..self }
     }
 
     /// Builds the map from corners already found (map px).

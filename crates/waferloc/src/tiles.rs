@@ -11,16 +11,17 @@
 //! Overlaps hold the same corners twice; each point of the map belongs to the tile in which it
 //! lies deepest (farthest from that tile's edges), and a tile keeps only the corners it owns.
 //! Gaps between tiles are allowed (a sparse scan): nothing is found there, and the report says
-//! how much of the map the tiles cover.
+//! how much of the map the tiles cover. Once placed, each tile is read again to lay its edges
+//! into the map's edge raster at its place, to the nearest pixel.
 //!
-//! Invariants: tiles are read one at a time, each once; a tile that cannot be read, a pixel size
+//! Invariants: tiles are read one at a time, twice each (corners and registration, then edges); a tile that cannot be read, a pixel size
 //! that disagrees with the manifest's, and an overlap whose textured content does not correlate
 //! are errors naming the tiles.
 
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
-use waferloc_features::{detect_corners_tiled, Corner, GrayImage};
+use waferloc_features::{detect_corners_tiled, Corner, EdgeRaster, GrayImage};
 
 use crate::image_io::{read_image, ImageError};
 use crate::map::{MapConfig, WaferMap};
@@ -506,7 +507,15 @@ impl WaferMap {
             .zip(&sizes)
             .map(|((r, f), &(w, h))| PlacedTile { file: f.clone(), x: r.x0, y: r.y0, width: w, height: h })
             .collect();
+        // The edge raster: each tile read again, now that its place is known, and laid there to
+        // the nearest pixel (within the raster's tolerance of a pixel and a 2-px cell).
+        let mut edges = EdgeRaster::new(width as u32, height as u32);
+        for (index, (f, r)) in files.iter().zip(&placed).enumerate() {
+            let img = read_image(f).map_err(|source| TileError::Image { index, source })?;
+            edges.add_tile(r.x0.round() as i64, r.y0.round() as i64, &img, &config.edges)?;
+        }
         let map = WaferMap::from_features(width as u32, height as u32, manifest.pixel_size_um, config, features)?
+            .with_edges(edges)
             .with_source(MapSource::Tiles { tiles: tiles.clone() });
         let report = TileReport {
             tiles,

@@ -76,6 +76,19 @@ fn overlapping_tiles_are_registered_merged_and_localize_like_the_whole_map() {
     .unwrap();
     let ratio = map.features().len() as f64 / whole.features().len() as f64;
     assert!((0.85..1.15).contains(&ratio), "tiled {} vs whole {}", map.features().len(), whole.features().len());
+    // The tiles' edges lie where the whole map's do, in the same directions.
+    let (tiled_edges, whole_edges) = (map.edges().expect("a map from tiles has edges"), whole.edges().unwrap());
+    let (mut edge_cells, mut shared) = (0, 0);
+    for y in (0..700).step_by(2) {
+        for x in (0..1000).step_by(2) {
+            let p = [x as f64, y as f64];
+            let m = tiled_edges.mask_at(p);
+            edge_cells += (m != 0) as usize;
+            shared += (m & whole_edges.mask_at(p) != 0) as usize;
+        }
+    }
+    assert!(edge_cells > 10_000, "{edge_cells} edge cells");
+    assert!(shared as f64 >= 0.9 * edge_cells as f64, "{shared} of {edge_cells} edge cells shared");
     // Eye-points over the tiled map are found where they are (in the frame of the first tile,
     // which the stage got right up to the common shift).
     let loc = Localizer::new(&map, LocalizerConfig::default()).unwrap();
