@@ -7,7 +7,7 @@ use criterion::{criterion_group, criterion_main, Criterion};
 
 mod features {
     use criterion::{black_box, BenchmarkId, Criterion};
-    use waferloc_features::{detect_corners, DetectorConfig, GrayImage};
+    use waferloc_features::{detect_corners, edge_samples, DetectorConfig, EdgeConfig, GrayImage};
 
     pub fn bench(c: &mut Criterion) {
         let wafer = super::common::wafer((2048, 2048));
@@ -16,6 +16,9 @@ mod features {
             let img = GrayImage::from_u8(side, side, &wafer.render_map(300, 300, side, side)).expect("size matches");
             group.bench_with_input(BenchmarkId::new("detect_corners", side), &img, |b, img| {
                 b.iter(|| detect_corners(black_box(img), &DetectorConfig::default()))
+            });
+            group.bench_with_input(BenchmarkId::new("edge_samples", side), &img, |b, img| {
+                b.iter(|| edge_samples(black_box(img), &EdgeConfig::default()))
             });
         }
         group.finish();

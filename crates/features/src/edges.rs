@@ -349,13 +349,18 @@ mod tests {
         }
     }
 
+    /// The raster of `img` read whole.
+    fn raster_of(img: &GrayImage) -> EdgeRaster {
+        let mut raster = EdgeRaster::new(img.width(), img.height());
+        raster.add_tile(0, 0, img, &EdgeConfig::default()).unwrap();
+        raster
+    }
+
     #[test]
     fn the_raster_agrees_with_the_samples_of_its_own_image() {
         let img = square(64, 20.0, 200.0);
-        let cfg = EdgeConfig::default();
-        let mut raster = EdgeRaster::new(64, 64);
-        raster.add_tile(0, 0, &img, &cfg).unwrap();
-        let samples = edge_samples(&img, &cfg).unwrap();
+        let raster = raster_of(&img);
+        let samples = edge_samples(&img, &EdgeConfig::default()).unwrap();
         assert!(samples.iter().all(|s| raster.agrees([s.x as f64, s.y as f64], s.orientation as f64)));
         // Turned by 90°, only samples at the square's corners, where both directions meet, agree;
         // off the square's outline, none.
@@ -374,8 +379,7 @@ mod tests {
     fn tiles_build_the_raster_of_the_whole() {
         let img = square(96, 20.0, 200.0);
         let cfg = EdgeConfig::default();
-        let mut whole = EdgeRaster::new(96, 96);
-        whole.add_tile(0, 0, &img, &cfg).unwrap();
+        let whole = raster_of(&img);
         let mut tiled = EdgeRaster::new(96, 96);
         for (x0, y0) in [(0, 0), (40, 0), (0, 40), (40, 40)] {
             tiled.add_tile(x0, y0, &img.crop(x0, y0, 56, 56), &cfg).unwrap();
