@@ -187,16 +187,21 @@ pub fn edge_samples(img: &GrayImage, cfg: &EdgeConfig) -> Result<Vec<EdgeSample>
     Ok(out)
 }
 
+/// A direction modulo 180° (radians) in bin units, `[0, ORIENTATION_BINS]` (the top only by
+/// rounding).
+fn bin_units(orientation: f64) -> f64 {
+    orientation.rem_euclid(std::f64::consts::PI) / std::f64::consts::PI * ORIENTATION_BINS as f64
+}
+
 /// The orientation bin of a direction modulo 180° (radians).
 fn bin_of(orientation: f64) -> u32 {
-    let b = (orientation.rem_euclid(std::f64::consts::PI) / std::f64::consts::PI * ORIENTATION_BINS as f64) as u32;
-    b.min(ORIENTATION_BINS - 1)
+    (bin_units(orientation) as u32).min(ORIENTATION_BINS - 1)
 }
 
 /// A direction modulo 180° (radians) in bin units, `[0, ORIENTATION_BINS)`: what
 /// [`accepted_bins_at`] takes, so that turning a direction is one addition.
 pub fn bin_position(orientation: f64) -> f32 {
-    let x = (orientation.rem_euclid(std::f64::consts::PI) / std::f64::consts::PI * ORIENTATION_BINS as f64) as f32;
+    let x = bin_units(orientation) as f32;
     if x >= ORIENTATION_BINS as f32 {
         0.0
     } else {

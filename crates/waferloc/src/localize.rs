@@ -472,6 +472,11 @@ impl<'m> Localizer<'m> {
                 any_candidate |= !votes.is_empty();
                 let top = votes.first().map_or(0, |v| v.votes);
                 for (rank, v) in votes.iter().enumerate() {
+                    // Past the candidates that may be verified, screened by edges or pooled,
+                    // the rest of the vote serves nothing (edge screening ends once a pose is found).
+                    if rank >= vote_limit && rank >= edge_screening && pooling == 0 {
+                        break;
+                    }
                     let Some((m1, m2)) = self.map.index().basis_points(v.basis) else { continue };
                     let (c1, c2) = (&corners[order.0], &corners[order.1]);
                     let Some(initial) =

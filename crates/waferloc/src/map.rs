@@ -108,13 +108,12 @@ impl WaferMap {
         height: u32,
         pixel_size_um: f64,
         config: &MapConfig,
-        tile: F,
+        mut tile: F,
     ) -> Result<Self, Error>
     where
         F: FnMut(u32, u32, u32, u32) -> Result<GrayImage, FeatureError>,
     {
         config.validate()?;
-        let mut tile = tile;
         let mut edges = EdgeRaster::new(width, height);
         let features =
             detect_corners_tiled(width, height, config.tile_px.max(64), &config.detector, |x0, y0, w, h| {

@@ -14,9 +14,9 @@
 //! how much of the map the tiles cover. Once placed, each tile is read again to lay its edges
 //! into the map's edge raster at its place, to the nearest pixel.
 //!
-//! Invariants: tiles are read one at a time, twice each (corners and registration, then edges); a tile that cannot be read, a pixel size
-//! that disagrees with the manifest's, and an overlap whose textured content does not correlate
-//! are errors naming the tiles.
+//! Invariants: tiles are read one at a time, twice each (corners and registration, then
+//! edges); a tile that cannot be read, a pixel size that disagrees with the manifest's, and an
+//! overlap whose textured content does not correlate are errors naming the tiles.
 
 use std::path::{Path, PathBuf};
 
