@@ -9,7 +9,7 @@ use anyhow::{bail, Context, Result};
 use rayon::prelude::*;
 use serde::Serialize;
 use waferloc::{GrayImage, Localization, Localizer, LocalizerConfig, MapConfig, Trace, WaferMap};
-use waferloc_synth::{EyeTruth, SynthConfig, VariationConfig, VariationKind, Wafer};
+use waferloc_synth::{AppliedVariation, EyeTruth, SynthConfig, VariationConfig, VariationKind, Wafer};
 
 use crate::{progress, report};
 use waferloc_picture as draw;
@@ -346,7 +346,9 @@ pub fn run(root: &Path, opts: &EvalOptions) -> Result<()> {
     ));
     md.push_str(&class_table(&records, k0 - 1));
     md.push_str(&miss_reasons(&records, k0 - 1, wafer.config().eye_size));
+    md.push_str(&strength_table(&records, k0 - 1));
     md.push_str(&predicted_vs_observed(&records, k0 - 1));
+    md.push_str(&precision_calibration(&records, k0 - 1));
 
     let mut summary = serde_json::json!({
         "tasks": records.len(),
@@ -444,6 +446,81 @@ fn class_table(records: &[Record], k: usize) -> String {
     for (name, [h, f, m, c]) in by {
         let n = h + f + m + c;
         s.push_str(&format!("| {name} | {n} | {h} | {f} | {m} | {c} |\n"));
+    }
+    s.push('\n');
+    s
+}
+
+/// Hit rate of the locatable eye-points by how strong each variation of the mix was: which
+/// variations, at which strength, the misses come from (each variation alone is a side study;
+/// this is the same variations in combination, as the standard run draws them).
+fn strength_table(records: &[Record], k: usize) -> String {
+    type Split = (&'static str, fn(&AppliedVariation) -> f64, &'static [f64]);
+    let off_axis = |v: &AppliedVariation| {
+        let r = v.angle_deg.rem_euclid(90.0);
+        r.min(90.0 - r)
+    };
+    let layers_changed = |v: &AppliedVariation| v.process.layer_grey.iter().filter(|g| g.is_some()).count() as f64;
+    let splits: [Split; 8] = [
+        ("blur σ (eye px)", |v| v.blur_sigma_px, &[0.5, 1.0]),
+        ("scale (layout px per eye px)", |v| v.scale, &[0.9, 1.1]),
+        ("noise σ (full scale)", |v| v.noise_sigma, &[0.0133, 0.0217]),
+        ("obliterated fraction", |v| v.obliterated_fraction, &[0.1, 0.2]),
+        ("gamma", |v| v.gamma, &[0.7, 1.4]),
+        ("inverted", |v| v.inverted as u8 as f64, &[0.5]),
+        ("rotation off the axes (°)", off_axis, &[2.0, 20.0]),
+        ("layers changed", layers_changed, &[0.5]),
+    ];
+    let locatable: Vec<&Record> = records.iter().filter(|r| r.truth.locatable()).collect();
+    let mut s = String::from("## Hits by the strength of each variation in the mix (default bases)\n\nLocatable eye-points split by one variation's strength at a time (the others as drawn).\n\n| variation | range | hit |\n|---|---|---|\n");
+    for (name, value, cuts) in splits {
+        for bin in 0..=cuts.len() {
+            let lo = if bin == 0 { f64::NEG_INFINITY } else { cuts[bin - 1] };
+            let hi = cuts.get(bin).copied().unwrap_or(f64::INFINITY);
+            let inside: Vec<&&Record> =
+                locatable.iter().filter(|r| (lo..hi).contains(&value(&r.truth.variation))).collect();
+            let hits = inside.iter().filter(|r| r.outcomes[k].0 == Outcome::Hit).count();
+            let range = match (bin, cuts.len()) {
+                (0, _) => format!("< {}", cuts[0]),
+                (b, n) if b == n => format!("≥ {}", cuts[b - 1]),
+                (b, _) => format!("{} – {}", cuts[b - 1], cuts[b]),
+            };
+            s.push_str(&format!("| {name} | {range} | {} |\n", rate(hits, inside.len())));
+        }
+    }
+    s.push('\n');
+    s
+}
+
+/// How well the precision each answer predicts for itself (`Found::center_sd_px`, `scale_sd`)
+/// matches the errors of the hits, overall and apart for strong blur, where corners are biased.
+fn precision_calibration(records: &[Record], k: usize) -> String {
+    let mut s = String::from("## Predicted precision of the hits vs their errors (default bases)\n\nEach answer predicts the standard deviation of its centre (radially) and of its scale from its inliers' residuals and spread, with the error they share added (`LocalizerConfig::shared_error`). For a Gaussian error, 95 % of centres fall within 1.73 predicted sd and 95 % of scales within 1.96.\n\n| hits | n | centre error / predicted sd: median, p95 | within 1.73 sd | scale error / predicted sd: median, p95 | within 1.96 sd |\n|---|---|---|---|---|---|\n");
+    for (name, blur) in
+        [("all", 0.0..f64::INFINITY), ("blur σ < 1 px", 0.0..1.0), ("blur σ ≥ 1 px", 1.0..f64::INFINITY)]
+    {
+        let (mut centre, mut scale) = (Vec::new(), Vec::new());
+        for r in records.iter().filter(|r| blur.contains(&r.truth.variation.blur_sigma_px)) {
+            let ((Outcome::Hit, Some(err)), Some(f), Some(t)) =
+                (r.outcomes[k], r.trace.answers[k].found(), r.truth.transform)
+            else {
+                continue;
+            };
+            if let (Some(c_sd), Some(s_sd)) = (f.center_sd_px, f.scale_sd) {
+                centre.push(err / c_sd);
+                scale.push((f.scale / t[0].hypot(t[1]) - 1.0).abs() / s_sd);
+            }
+        }
+        let share = |v: &[f64], z: f64| 100.0 * v.iter().filter(|&&x| x <= z).count() as f64 / v.len().max(1) as f64;
+        let (c_in, s_in) = (share(&centre, 1.73), share(&scale, 1.96));
+        s.push_str(&format!(
+            "| {name} | {} | {:.2}, {:.2} | {c_in:.1} % | {:.2}, {:.2} | {s_in:.1} % |\n",
+            centre.len(),
+            quantile(&mut centre, 0.5),
+            quantile(&mut centre, 0.95),
+            quantile(&mut scale, 0.5),
+            quantile(&mut scale, 0.95),
+        ));
     }
     s.push('\n');
     s

@@ -62,6 +62,8 @@ fn answer_json(file: &Path, answer: &Localization, seconds: f64, pixel_size_um: 
             v["scale"] = json!(f.scale);
             v["inliers"] = json!(f.inliers);
             v["rms_px"] = json!(f.rms_px);
+            v["center_sd_px"] = json!(f.center_sd_px);
+            v["scale_sd"] = json!(f.scale_sd);
             v["confidence"] = json!(f.confidence);
             v["false_alarm_log10"] = json!(f.false_alarm_log10);
         }

@@ -100,7 +100,8 @@ enum Command {
     ///
     /// JSON lines carry file, found, status (found | not_found | ambiguous | error), transform
     /// [a,b,tx,ty] (eye px → map px), center, center_um, angle_deg, scale, inliers, rms_px
-    /// (eye px), confidence, seconds; ambiguous answers add candidates, errors add error.
+    /// (eye px), center_sd_px and scale_sd (predicted precision), confidence, seconds; ambiguous
+    /// answers add candidates, errors add error.
     #[command(verbatim_doc_comment)]
     Locate {
         /// The map file.

@@ -168,6 +168,49 @@ impl Similarity {
     }
 }
 
+/// How precisely a least-squares similarity fit is determined by the points it was fitted on
+/// ([`fit_precision`]): standard deviations from the residuals' spread and the points' layout.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FitPrecision {
+    /// Of the relative scale (unitless; the angle's, in radians, is the same).
+    pub scale_sd: f64,
+    /// Of the image of the point asked about, radially, in the units of `src`.
+    pub at_sd: f64,
+}
+
+/// The precision of a similarity fitted to the points `src` whose residuals have RMS (2-D)
+/// `rms`, in the units of `src`, at the point `at`; `None` below 3 points or when they coincide.
+///
+/// Residuals are taken as independent with equal variance in each coordinate, estimated with
+/// `2n − 4` degrees of freedom. With `S² = Σ|p − p̄|²` the parameters `(a, b)` decouple from the
+/// translation at the centroid: `sd(a) = sd(b) = σ / S`, and a point `q` maps with
+/// `σ²·(1/n + |q − p̄|²/S²)` per coordinate. Inliers crowded in one corner of the field fix
+/// their own place well and the rest of the field, the scale and the angle poorly.
+///
+/// ```
+/// use waferloc_verify::fit_precision;
+/// let spread = [[0.0, 0.0], [100.0, 0.0], [0.0, 100.0], [100.0, 100.0]];
+/// let crowded = [[0.0, 0.0], [10.0, 0.0], [0.0, 10.0], [10.0, 10.0]];
+/// let (s, c) = (fit_precision(&spread, 0.5, [50.0, 50.0]).unwrap(), fit_precision(&crowded, 0.5, [50.0, 50.0]).unwrap());
+/// assert!(c.scale_sd > 9.0 * s.scale_sd && c.at_sd > s.at_sd);
+/// ```
+pub fn fit_precision(src: &[[f64; 2]], rms: f64, at: [f64; 2]) -> Option<FitPrecision> {
+    let n = src.len();
+    if n < 3 || !rms.is_finite() {
+        return None;
+    }
+    let inv = 1.0 / n as f64;
+    let c = src.iter().fold([0.0, 0.0], |c, p| [c[0] + p[0] * inv, c[1] + p[1] * inv]);
+    let s2: f64 = src.iter().map(|p| (p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2)).sum();
+    if s2 <= 1e-12 {
+        return None;
+    }
+    // Per-coordinate variance: n·rms² squared residuals over 2n − 4 degrees of freedom.
+    let var = n as f64 * rms * rms / (2 * n - 4) as f64;
+    let d2 = (at[0] - c[0]).powi(2) + (at[1] - c[1]).powi(2);
+    Some(FitPrecision { scale_sd: (var / s2).sqrt(), at_sd: (2.0 * var * (inv + d2 / s2)).sqrt() })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -180,6 +223,61 @@ mod tests {
             tx,
             ty,
         })
+    }
+
+    /// The predicted precision matches the spread of fits to points with Gaussian noise (a
+    /// Monte-Carlo check, seeded): 15 points crowded in one corner of a 256-px field, the
+    /// centre asked about far from them.
+    #[test]
+    fn fit_precision_matches_the_spread_of_noisy_fits() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let gauss = |rng: &mut rand_chacha::ChaCha8Rng| {
+            let (u, v): (f64, f64) = (rng.random_range(1e-12..1.0), rng.random_range(0.0..1.0));
+            (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+        };
+        let truth = Similarity { a: 1.1 * 0.8, b: 1.1 * 0.6, tx: 40.0, ty: -15.0 };
+        let src: Vec<[f64; 2]> = (0..15).map(|_| [rng.random_range(0.0..70.0), rng.random_range(0.0..70.0)]).collect();
+        let (at, sigma, trials) = ([127.5, 127.5], 0.4, 4000);
+        let (mut scale_sq, mut at_sq, mut predicted_scale, mut predicted_at) = (0.0, 0.0, 0.0, 0.0);
+        for _ in 0..trials {
+            // Noise of `sigma` src units per coordinate, in dst units.
+            let dst: Vec<[f64; 2]> = src
+                .iter()
+                .map(|&p| {
+                    let q = truth.apply(p);
+                    [q[0] + 1.1 * sigma * gauss(&mut rng), q[1] + 1.1 * sigma * gauss(&mut rng)]
+                })
+                .collect();
+            let fit = Similarity::fit(&src, &dst).unwrap();
+            let rms = (src
+                .iter()
+                .zip(&dst)
+                .map(|(p, q)| {
+                    let r = fit.apply(*p);
+                    (r[0] - q[0]).powi(2) + (r[1] - q[1]).powi(2)
+                })
+                .sum::<f64>()
+                / src.len() as f64)
+                .sqrt()
+                / 1.1;
+            let p = fit_precision(&src, rms, at).unwrap();
+            predicted_scale += p.scale_sd / trials as f64;
+            predicted_at += p.at_sd / trials as f64;
+            scale_sq += (fit.scale() / truth.scale() - 1.0).powi(2) / trials as f64;
+            let (f, t) = (fit.apply(at), truth.apply(at));
+            at_sq += ((f[0] - t[0]).powi(2) + (f[1] - t[1]).powi(2)) / 1.21 / trials as f64;
+        }
+        let (scale_sd, at_sd) = (scale_sq.sqrt(), at_sq.sqrt());
+        assert!(
+            (predicted_scale / scale_sd - 1.0).abs() < 0.1,
+            "scale sd: predicted {predicted_scale}, observed {scale_sd}"
+        );
+        assert!((predicted_at / at_sd - 1.0).abs() < 0.1, "centre sd: predicted {predicted_at}, observed {at_sd}");
+        // The field's centre lies far from the points: fixed several times worse than their own centroid.
+        let centroid = src.iter().fold([0.0, 0.0], |c, p| [c[0] + p[0] / 15.0, c[1] + p[1] / 15.0]);
+        let at_centroid = fit_precision(&src, sigma * 2f64.sqrt(), centroid).unwrap().at_sd;
+        assert!(at_sd > 3.0 * at_centroid, "centre sd {at_sd}, at the points' centroid {at_centroid}");
     }
 
     proptest! {

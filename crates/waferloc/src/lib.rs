@@ -34,14 +34,16 @@ mod shifts;
 mod tiles;
 
 pub use image_io::{decode_image, read_image, read_image_limited, ImageError, DEFAULT_MAX_DECODE_BYTES};
-pub use localize::{Found, Localization, Localizer, LocalizerConfig, NotFoundReason, Prior, Trace, Window};
+pub use localize::{
+    Found, Localization, Localizer, LocalizerConfig, NotFoundReason, Prior, SharedError, Trace, Window,
+};
 pub use map::{MapConfig, WaferMap};
 pub use mapfile::{frame_payload, MapFileError, FORMAT_VERSION, MAGIC};
 pub use tiles::{MapPixels, MapSource, PlacedTile, TileConfig, TileEntry, TileError, TileManifest, TileReport};
 pub use waferloc_features::{detect_corners, Corner, DetectorConfig, EdgeConfig, EdgeRaster, GrayImage};
 pub use waferloc_hash::{Binning, IndexConfig, MemoryAccount, VoteConfig, VoteStats};
 pub use waferloc_quadtree::Region;
-pub use waferloc_verify::{Similarity, VerifyConfig};
+pub use waferloc_verify::{fit_precision, FitPrecision, Similarity, VerifyConfig};
 
 /// What can go wrong.
 #[derive(Debug, thiserror::Error)]

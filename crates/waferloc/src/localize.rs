@@ -5,8 +5,8 @@ use waferloc_features::{detect_corners, edge_samples, Corner, DetectorConfig, Ed
 use waferloc_hash::{select_bases, Vote, VoteConfig, VoteStats};
 use waferloc_quadtree::Region;
 use waferloc_verify::{
-    chance_log10, local_chance_rate, model_chance_rate, verify, Coverage, EyeFeatures, Hypothesis, MapPoints,
-    Similarity, VerifyConfig,
+    chance_log10, fit_precision, local_chance_rate, model_chance_rate, verify, Coverage, EyeFeatures, Hypothesis,
+    MapPoints, Similarity, VerifyConfig,
 };
 
 use crate::edges::EyeEdges;
@@ -75,6 +75,27 @@ pub struct LocalizerConfig {
     /// position error's p95 from 0.30 to 0.33 px). Default `None`: edges never decide.
     #[serde(default)]
     pub edge_rescue_log10: Option<f64>,
+    /// The part of a pose's error that its inliers share and no number of them averages away,
+    /// as standard deviations added in quadrature to the fit's own in `Found::center_sd_px`
+    /// (map px) and `Found::scale_sd`: a layer's misregistration moves all its corners together,
+    /// blur and line-width bias move them along their bisectors. Default 0.15 px and 0.0005, with
+    /// which 95 % of the standard run's hits lie within the predicted 95 % bounds
+    /// (`docs/BENCHMARKS.md`, "Predicted precision").
+    #[serde(default = "default_shared_error")]
+    pub shared_error: SharedError,
+}
+
+/// See [`LocalizerConfig::shared_error`].
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SharedError {
+    /// Of the centre, radially, map px.
+    pub center_px: f64,
+    /// Of the relative scale.
+    pub scale: f64,
+}
+
+fn default_shared_error() -> SharedError {
+    SharedError { center_px: 0.15, scale: 0.0005 }
 }
 
 fn default_edge_screened_candidates() -> usize {
@@ -99,6 +120,7 @@ impl Default for LocalizerConfig {
             edges: EdgeConfig::default(),
             edge_screened_candidates: default_edge_screened_candidates(),
             edge_rescue_log10: None,
+            shared_error: default_shared_error(),
         }
     }
 }
@@ -155,6 +177,13 @@ impl LocalizerConfig {
                 return bad(f, x);
             }
         }
+        for (f, x) in
+            [("shared_error.center_px", self.shared_error.center_px), ("shared_error.scale", self.shared_error.scale)]
+        {
+            if !(x.is_finite() && x >= 0.0) {
+                return bad(f, x);
+            }
+        }
         Ok(())
     }
 }
@@ -185,6 +214,16 @@ pub struct Found {
     pub confidence: f64,
     /// The inliers as `(eye point, map point)` pairs, eye px and map px (for pictures).
     pub matches: Vec<([f64; 2], [f64; 2])>,
+    /// Predicted standard deviation of `center`, radially, map px: the fit's own, from the
+    /// inliers' residuals and how they spread over the field ([`fit_precision`]), and the part
+    /// they share ([`LocalizerConfig::shared_error`]); 1.73 of it bounds 95 % of the errors
+    /// (`docs/BENCHMARKS.md` compares it with the eval's). `None` below 3 inliers.
+    #[serde(default)]
+    pub center_sd_px: Option<f64>,
+    /// Predicted standard deviation of the relative scale (and of the angle, radians), likewise;
+    /// 1.96 of it bounds 95 % of the errors.
+    #[serde(default)]
+    pub scale_sd: Option<f64>,
 }
 
 /// Why nothing was found.
@@ -829,14 +868,16 @@ impl<'m> Localizer<'m> {
             candidates.extend(repeats);
             return Localization::Ambiguous { candidates };
         }
-        found(best, best_nfa)
+        found(best, best_nfa, eye.field(), &cfg.shared_error)
     }
 }
 
 /// The answer `s`, with log10 expected false alarms `nfa`.
-fn found(s: &Scored, nfa: f64) -> Localization {
+fn found(s: &Scored, nfa: f64, field: (u32, u32), shared: &SharedError) -> Localization {
     let h = &s.hypothesis;
     let t = h.transform;
+    let eye_points: Vec<[f64; 2]> = s.matches.iter().map(|&(e, _)| e).collect();
+    let precision = fit_precision(&eye_points, h.rms_px, eye_center(field));
     Localization::Found(Found {
         transform: t.to_array(),
         center: s.center,
@@ -848,6 +889,8 @@ fn found(s: &Scored, nfa: f64) -> Localization {
         false_alarm_log10: nfa,
         confidence: (1.0 - 10f64.powf(nfa)).clamp(0.0, 1.0),
         matches: s.matches.clone(),
+        center_sd_px: precision.map(|p| (p.at_sd * t.scale()).hypot(shared.center_px)),
+        scale_sd: precision.map(|p| p.scale_sd.hypot(shared.scale)),
     })
 }
 

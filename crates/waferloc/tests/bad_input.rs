@@ -9,7 +9,7 @@ use std::sync::OnceLock;
 
 use waferloc::{
     Corner, DetectorConfig, Error, GrayImage, IndexConfig, Localization, Localizer, LocalizerConfig, MapConfig, Prior,
-    Region, TileConfig, TileEntry, TileManifest, VerifyConfig, VoteConfig, WaferMap, Window,
+    Region, SharedError, TileConfig, TileEntry, TileManifest, VerifyConfig, VoteConfig, WaferMap, Window,
 };
 use waferloc_synth::{SynthConfig, VariationConfig, Wafer};
 
@@ -231,6 +231,17 @@ fn cases() -> Vec<Case> {
             Error("needs more than"),
         ),
         // Settings out of range.
+        (
+            "negative shared error",
+            Box::new(move || {
+                localize_with(
+                    constant(8, 8, 0.0),
+                    LocalizerConfig { shared_error: SharedError { center_px: -0.1, scale: 0.0 }, ..cfg() },
+                    Prior::default(),
+                )
+            }),
+            Error("shared_error.center_px"),
+        ),
         (
             "NaN false-alarm threshold",
             Box::new(move || {

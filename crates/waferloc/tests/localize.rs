@@ -41,7 +41,7 @@ fn locates_rotated_rescaled_inverted_eye_points_and_never_guesses() {
     let w = wafer(v);
     let map = map_of(&w);
     let loc = Localizer::new(&map, LocalizerConfig::default()).unwrap();
-    let (mut locatable, mut hits) = (0, 0);
+    let (mut locatable, mut hits, mut within_bound) = (0, 0, 0);
     for i in 0..40 {
         let (img, truth) = eye(&w, i);
         let answer = loc.localize(&img).unwrap();
@@ -49,6 +49,12 @@ fn locates_rotated_rescaled_inverted_eye_points_and_never_guesses() {
             Some(t) => {
                 if let Some(f) = answer.found() {
                     assert!(is_hit(&answer, t), "eye-point {i}: found at {:?}, truth {t:?}", f.center);
+                    // Each answer's predicted precision bounds its error 95 % of the time.
+                    let c = 127.5;
+                    let centre = [t[0] * c - t[1] * c + t[2], t[1] * c + t[0] * c + t[3]];
+                    let sd = f.center_sd_px.expect("a found pose has at least 3 inliers");
+                    assert!(sd >= loc.config().shared_error.center_px && f.scale_sd.is_some_and(|s| s > 0.0));
+                    within_bound += ((f.center[0] - centre[0]).hypot(f.center[1] - centre[1]) <= 1.73 * sd) as usize;
                 }
                 if truth.locatable() {
                     locatable += 1;
@@ -59,6 +65,7 @@ fn locates_rotated_rescaled_inverted_eye_points_and_never_guesses() {
         }
     }
     assert!(hits * 2 >= locatable, "{hits} hits of {locatable} locatable eye-points");
+    assert!(within_bound * 10 >= hits * 8, "{within_bound} of {hits} hits within their predicted 95 % bound");
 }
 
 #[test]
