@@ -346,7 +346,8 @@ pub fn run(root: &Path, opts: &EvalOptions) -> Result<()> {
     ));
     md.push_str(&class_table(&records, k0 - 1));
     md.push_str(&miss_reasons(&records, k0 - 1, wafer.config().eye_size));
-    md.push_str(&strength_table(&records, k0 - 1));
+    let (strength_md, strength_bars) = strength_table(&records, k0 - 1);
+    md.push_str(&strength_md);
     md.push_str(&predicted_vs_observed(&records, k0 - 1));
     md.push_str(&precision_calibration(&records, k0 - 1));
 
@@ -372,6 +373,7 @@ pub fn run(root: &Path, opts: &EvalOptions) -> Result<()> {
     fs::write(out_dir.join("report.md"), &md)?;
     fs::write(out_dir.join("summary.json"), serde_json::to_string_pretty(&summary)?)?;
     plot_by_bases(&by_bases).save(out_dir.join("bases.png"))?;
+    plot_strength(&strength_bars).save(out_dir.join("strength.png"))?;
     gallery(&wafer, &records, k0 - 1).save(out_dir.join("failures.png"))?;
     println!("{md}");
     eprintln!("wrote {}", out_dir.display());
@@ -453,43 +455,87 @@ fn class_table(records: &[Record], k: usize) -> String {
 
 /// Hit rate of the locatable eye-points by how strong each variation of the mix was: which
 /// variations, at which strength, the misses come from (each variation alone is a side study;
-/// this is the same variations in combination, as the standard run draws them).
-fn strength_table(records: &[Record], k: usize) -> String {
-    type Split = (&'static str, fn(&AppliedVariation) -> f64, &'static [f64]);
+/// this is the same variations in combination, as the standard run draws them). Returns the
+/// report's section and the bars of `strength.png`.
+fn strength_table(records: &[Record], k: usize) -> (String, Vec<StrengthBar>) {
+    // (name, ASCII name for the picture, value, cuts between the ranges).
+    type Split = (&'static str, &'static str, fn(&AppliedVariation) -> f64, &'static [f64]);
     let off_axis = |v: &AppliedVariation| {
         let r = v.angle_deg.rem_euclid(90.0);
         r.min(90.0 - r)
     };
     let layers_changed = |v: &AppliedVariation| v.process.layer_grey.iter().filter(|g| g.is_some()).count() as f64;
     let splits: [Split; 8] = [
-        ("blur σ (eye px)", |v| v.blur_sigma_px, &[0.5, 1.0]),
-        ("scale (layout px per eye px)", |v| v.scale, &[0.9, 1.1]),
-        ("noise σ (full scale)", |v| v.noise_sigma, &[0.0133, 0.0217]),
-        ("obliterated fraction", |v| v.obliterated_fraction, &[0.1, 0.2]),
-        ("gamma", |v| v.gamma, &[0.7, 1.4]),
-        ("inverted", |v| v.inverted as u8 as f64, &[0.5]),
-        ("rotation off the axes (°)", off_axis, &[2.0, 20.0]),
-        ("layers changed", layers_changed, &[0.5]),
+        ("blur σ (eye px)", "blur sigma px", |v| v.blur_sigma_px, &[0.5, 1.0]),
+        ("scale (layout px per eye px)", "scale", |v| v.scale, &[0.9, 1.1]),
+        ("noise σ (full scale)", "noise sigma", |v| v.noise_sigma, &[0.0133, 0.0217]),
+        ("obliterated fraction", "obliterated", |v| v.obliterated_fraction, &[0.1, 0.2]),
+        ("gamma", "gamma", |v| v.gamma, &[0.7, 1.4]),
+        ("inverted", "inverted", |v| v.inverted as u8 as f64, &[0.5]),
+        ("rotation off the axes (°)", "off-axis deg", off_axis, &[2.0, 20.0]),
+        ("layers changed", "layers changed", layers_changed, &[0.5]),
     ];
     let locatable: Vec<&Record> = records.iter().filter(|r| r.truth.locatable()).collect();
-    let mut s = String::from("## Hits by the strength of each variation in the mix (default bases)\n\nLocatable eye-points split by one variation's strength at a time (the others as drawn).\n\n| variation | range | hit |\n|---|---|---|\n");
-    for (name, value, cuts) in splits {
+    let mut s = String::from("## Hits by the strength of each variation in the mix (default bases)\n\nLocatable eye-points split by one variation's strength at a time (the others as drawn; `strength.png` draws it).\n\n| variation | range | hit |\n|---|---|---|\n");
+    let mut bars = Vec::new();
+    for (group, (name, ascii, value, cuts)) in splits.into_iter().enumerate() {
         for bin in 0..=cuts.len() {
             let lo = if bin == 0 { f64::NEG_INFINITY } else { cuts[bin - 1] };
             let hi = cuts.get(bin).copied().unwrap_or(f64::INFINITY);
             let inside: Vec<&&Record> =
                 locatable.iter().filter(|r| (lo..hi).contains(&value(&r.truth.variation))).collect();
             let hits = inside.iter().filter(|r| r.outcomes[k].0 == Outcome::Hit).count();
-            let range = match (bin, cuts.len()) {
+            let range = |ge: &str, en: &str| match (bin, cuts.len()) {
                 (0, _) => format!("< {}", cuts[0]),
-                (b, n) if b == n => format!("≥ {}", cuts[b - 1]),
-                (b, _) => format!("{} – {}", cuts[b - 1], cuts[b]),
+                (b, n) if b == n => format!("{ge} {}", cuts[b - 1]),
+                (b, _) => format!("{}{en}{}", cuts[b - 1], cuts[b]),
             };
-            s.push_str(&format!("| {name} | {range} | {} |\n", rate(hits, inside.len())));
+            s.push_str(&format!("| {name} | {} | {} |\n", range("≥", " – "), rate(hits, inside.len())));
+            bars.push(StrengthBar { group, label: format!("{ascii} {}", range(">=", "-")), hits, n: inside.len() });
         }
     }
     s.push('\n');
-    s
+    (s, bars)
+}
+
+/// One bar of `strength.png`.
+struct StrengthBar {
+    /// Which variation (bars of one share a colour).
+    group: usize,
+    label: String,
+    hits: usize,
+    n: usize,
+}
+
+/// Hit rate per variation strength as horizontal bars with their 95 % intervals.
+fn plot_strength(bars: &[StrengthBar]) -> image::RgbImage {
+    let (row, x0, x1) = (18i64, 230.0, 620.0);
+    let h = 50 + row * bars.len() as i64 + 30;
+    let mut img = image::RgbImage::from_pixel(680, h as u32, image::Rgb([20, 20, 28]));
+    draw::text(&mut img, 10, 10, "hit rate by variation strength in the full mix", draw::WHITE, 1);
+    let px = |r: f64| x0 + (x1 - x0) * r;
+    let colours = [draw::GREEN, draw::CYAN, draw::YELLOW];
+    for (i, b) in bars.iter().enumerate() {
+        let y = 40 + row * i as i64;
+        let r = b.hits as f64 / b.n.max(1) as f64;
+        let (lo, hi) = wilson(b.hits, b.n);
+        let colour = colours[b.group % colours.len()];
+        draw::text(&mut img, 10, y + 3, &b.label, draw::WHITE, 1);
+        for dy in 2..row - 4 {
+            for x in x0 as i64..px(r) as i64 {
+                img.put_pixel(x as u32, (y + dy) as u32, colour);
+            }
+        }
+        let yc = (y + row / 2 - 1) as f32;
+        imageproc::drawing::draw_line_segment_mut(&mut img, (px(lo) as f32, yc), (px(hi) as f32, yc), draw::WHITE);
+        draw::text(&mut img, px(hi) as i64 + 6, y + 3, &format!("{:.0}%", 100.0 * r), draw::WHITE, 1);
+    }
+    let axis_y = 40 + row * bars.len() as i64 + 6;
+    for t in 0..=4 {
+        let r = t as f64 / 4.0;
+        draw::text(&mut img, px(r) as i64 - 12, axis_y, &format!("{}%", (r * 100.0) as u32), draw::WHITE, 1);
+    }
+    img
 }
 
 /// How well the precision each answer predicts for itself (`Found::center_sd_px`, `scale_sd`)
