@@ -864,6 +864,7 @@ pub fn diagnose(opts: &EvalOptions, n: u64) -> Result<()> {
                 voted: 0,
                 candidates: 0,
                 true_votes: Vec::new(),
+                blur_sigma_px: eye.truth.variation.blur_sigma_px,
             };
             for &(e1, e2) in &bases {
                 let (p1, p2) = (to_map(&corners[e1]), to_map(&corners[e2]));
@@ -916,7 +917,12 @@ struct Diagnosis {
     candidates: usize,
     /// (votes of the true map basis, votes of the best), per order where it got any.
     true_votes: Vec<(u32, u32)>,
+    /// The eye-point's blur, eye px (the largest single loss in the mix).
+    blur_sigma_px: f64,
 }
+
+/// Eye-points blurred this much or more are reported apart by the diagnosis, eye px.
+const BLURRED_PX: f64 = 1.0;
 
 fn diagnosis_report(rows: &[Diagnosis], cfg: &LocalizerConfig) -> String {
     let sum = |f: &dyn Fn(&Diagnosis) -> usize| rows.iter().map(f).sum::<usize>();
@@ -947,8 +953,23 @@ fn diagnosis_report(rows: &[Diagnosis], cfg: &LocalizerConfig) -> String {
     }
     let counts: Vec<String> = per_eye.iter().enumerate().map(|(k, n)| format!("{k}: {n}")).collect();
     s.push_str(&format!("Eye-points by the number of bases chosen: {}.\n\n", counts.join(", ")));
+    // Blurred views apart: blur σ ≥ 1 px is the largest single loss of the standard mix.
+    let blurred = |d: &Diagnosis| d.blur_sigma_px >= BLURRED_PX;
+    for (name, part) in [("sharper", false), ("blurred", true)] {
+        let split: Vec<&Diagnosis> = rows.iter().filter(|d| blurred(d) == part).collect();
+        let n = split.len().max(1) as f64;
+        let (c, m) = (split.iter().map(|d| d.corners).sum::<usize>(), split.iter().map(|d| d.on_map).sum::<usize>());
+        let inliers = split.iter().map(|d| d.truth_inliers).sum::<usize>() as f64 / n;
+        s.push_str(&format!(
+            "{name} (blur σ {} {BLURRED_PX} px): {} eye-points, {:.0} corners each, {:.1} % on map corners, {inliers:.1} inliers at the true pose\n\n",
+            if part { "≥" } else { "<" },
+            split.len(),
+            c as f64 / n,
+            pct(m, c)
+        ));
+    }
     let floor = 2 * cfg.verify.min_inliers;
-    let mut by: BTreeMap<&str, usize> = BTreeMap::new();
+    let mut by: BTreeMap<&str, [usize; 3]> = BTreeMap::new();
     for d in rows {
         let link = match d.outcome {
             Outcome::Hit => "0. hit",
@@ -960,13 +981,15 @@ fn diagnosis_report(rows: &[Diagnosis], cfg: &LocalizerConfig) -> String {
             _ if d.candidates == 0 => "5. missed: votes, but too few to be a candidate",
             _ => "6. missed: a candidate, lost in verification or decision",
         };
-        *by.entry(link).or_default() += 1;
+        let e = by.entry(link).or_default();
+        e[0] += 1;
+        e[1 + blurred(d) as usize] += 1;
     }
     s.push_str(&format!(
-        "Where the chain broke (a true pose verifying with ≥ {floor} inliers counts as verifying):\n\n| outcome | eye-points |\n|---|---|\n"
+        "Where the chain broke (a true pose verifying with ≥ {floor} inliers counts as verifying):\n\n| outcome | eye-points | blur σ < {BLURRED_PX} px | blur σ ≥ {BLURRED_PX} px |\n|---|---|---|---|\n"
     ));
-    for (link, n) in by {
-        s.push_str(&format!("| {link} | {n} |\n"));
+    for (link, [n, sharp, blur]) in by {
+        s.push_str(&format!("| {link} | {n} | {sharp} | {blur} |\n"));
     }
     s
 }
