@@ -612,7 +612,7 @@ mod tests {
             ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt()
         };
         let polished = error(&VerifyConfig::default());
-        let unpolished = error(&VerifyConfig { polish_tolerance_px: Some(0.5), ..VerifyConfig::default() });
+        let unpolished = error(&VerifyConfig { polish_tolerance_px: None, ..VerifyConfig::default() });
         assert!(polished < 0.02, "{polished} px");
         assert!(unpolished > 0.1, "{unpolished} px");
     }
