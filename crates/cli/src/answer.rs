@@ -84,17 +84,18 @@ pub fn error_json(file: &str, message: &str, seconds: f64) -> Value {
 
 /// The header of the readable table.
 pub const TABLE_HEADER: &str =
-    "file                                     status             x          y    angle°   scale inliers       ms";
+    "file                                     status             x          y  ±px (1σ)    angle°   scale inliers       ms";
 
 /// One answer as a row of the readable table.
 pub fn table_row(value: &Value) -> String {
     let num = |v: &Value, digits: usize| v.as_f64().map_or("-".to_string(), |x| format!("{x:.digits$}"));
     format!(
-        "{:<40} {:<10} {:>10} {:>10} {:>9} {:>7} {:>7} {:>8.2}",
+        "{:<40} {:<10} {:>10} {:>10} {:>9} {:>9} {:>7} {:>7} {:>8.2}",
         value["file"].as_str().unwrap_or("?"),
         value["status"].as_str().unwrap_or("?"),
         num(&value["center"][0], 2),
         num(&value["center"][1], 2),
+        num(&value["center_sd_px"], 2),
         num(&value["angle_deg"], 3),
         num(&value["scale"], 4),
         value["inliers"],
