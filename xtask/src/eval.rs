@@ -90,6 +90,11 @@ fn eye_centre(eye_size: (u32, u32)) -> [f64; 2] {
     [(eye_size.0 as f64 - 1.0) / 2.0, (eye_size.1 as f64 - 1.0) / 2.0]
 }
 
+/// The relative error of a scale found against the truth's transform `[a, b, tx, ty]`.
+fn scale_error(scale: f64, truth: [f64; 4]) -> f64 {
+    (scale / truth[0].hypot(truth[1]) - 1.0).abs()
+}
+
 /// Scores an answer against the truth: a hit is within 2 px, 1° and 1 % of it.
 pub(crate) fn score(truth: &EyeTruth, answer: &Localization, eye_size: (u32, u32)) -> (Outcome, Option<f64>) {
     score_pose(truth, answer.found().map(|f| (f.center, f.angle_deg, f.scale)), eye_size)
@@ -106,8 +111,7 @@ pub(crate) fn score_pose(
             let err = dist(center, truth_center);
             let ta = t[1].atan2(t[0]).to_degrees();
             let da = angle_error_deg(angle_deg, ta);
-            let ts = t[0].hypot(t[1]);
-            let ds = (scale / ts - 1.0).abs();
+            let ds = scale_error(scale, t);
             if err <= 2.0 && da <= 1.0 && ds <= 0.01 {
                 (Outcome::Hit, Some(err))
             } else {
@@ -283,7 +287,7 @@ pub fn run(root: &Path, opts: &EvalOptions) -> Result<()> {
             pos.push(e);
             let ta = t[1].atan2(t[0]).to_degrees();
             ang.push(angle_error_deg(f.angle_deg, ta));
-            scl.push((f.scale / t[0].hypot(t[1]) - 1.0).abs());
+            scl.push(scale_error(f.scale, t));
         }
     }
     let (pos_med, pos_p95) = (quantile(&mut pos, 0.5), quantile(&mut pos, 0.95));
@@ -539,12 +543,16 @@ fn plot_strength(bars: &[StrengthBar]) -> image::RgbImage {
 }
 
 /// How well the precision each answer predicts for itself (`Found::center_sd_px`, `scale_sd`)
-/// matches the errors of the hits, overall and apart for strong blur, where corners are biased.
+/// matches the errors of the hits, overall and apart for strong blur ([`BLURRED_PX`]), where
+/// corners are biased.
 fn precision_calibration(records: &[Record], k: usize) -> String {
     let mut s = String::from("## Predicted precision of the hits vs their errors (default bases)\n\nEach answer predicts the standard deviation of its centre (radially) and of its scale from its inliers' residuals and spread, with the error they share added (`LocalizerConfig::shared_error`). For a Gaussian error, 95 % of centres fall within 1.73 predicted sd and 95 % of scales within 1.96.\n\n| hits | n | centre error / predicted sd: median, p95 | within 1.73 sd | scale error / predicted sd: median, p95 | within 1.96 sd |\n|---|---|---|---|---|---|\n");
-    for (name, blur) in
-        [("all", 0.0..f64::INFINITY), ("blur σ < 1 px", 0.0..1.0), ("blur σ ≥ 1 px", 1.0..f64::INFINITY)]
-    {
+    let parts = [
+        ("all".to_string(), 0.0..f64::INFINITY),
+        (format!("blur σ < {BLURRED_PX} px"), 0.0..BLURRED_PX),
+        (format!("blur σ ≥ {BLURRED_PX} px"), BLURRED_PX..f64::INFINITY),
+    ];
+    for (name, blur) in parts {
         let (mut centre, mut scale) = (Vec::new(), Vec::new());
         for r in records.iter().filter(|r| blur.contains(&r.truth.variation.blur_sigma_px)) {
             let ((Outcome::Hit, Some(err)), Some(f), Some(t)) =
@@ -554,7 +562,7 @@ fn precision_calibration(records: &[Record], k: usize) -> String {
             };
             if let (Some(c_sd), Some(s_sd)) = (f.center_sd_px, f.scale_sd) {
                 centre.push(err / c_sd);
-                scale.push((f.scale / t[0].hypot(t[1]) - 1.0).abs() / s_sd);
+                scale.push(scale_error(f.scale, t) / s_sd);
             }
         }
         let share = |v: &[f64], z: f64| 100.0 * v.iter().filter(|&&x| x <= z).count() as f64 / v.len().max(1) as f64;
@@ -921,7 +929,8 @@ struct Diagnosis {
     blur_sigma_px: f64,
 }
 
-/// Eye-points blurred this much or more are reported apart by the diagnosis, eye px.
+/// Eye-points blurred this much or more are reported apart (the diagnosis, the predicted
+/// precision), eye px.
 const BLURRED_PX: f64 = 1.0;
 
 fn diagnosis_report(rows: &[Diagnosis], cfg: &LocalizerConfig) -> String {

@@ -231,11 +231,9 @@ mod tests {
     #[test]
     fn fit_precision_matches_the_spread_of_noisy_fits() {
         use rand::{Rng, SeedableRng};
+        use rand_distr::{Distribution, StandardNormal};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-        let gauss = |rng: &mut rand_chacha::ChaCha8Rng| {
-            let (u, v): (f64, f64) = (rng.random_range(1e-12..1.0), rng.random_range(0.0..1.0));
-            (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
-        };
+        let gauss = |rng: &mut rand_chacha::ChaCha8Rng| -> f64 { StandardNormal.sample(rng) };
         let truth = Similarity { a: 1.1 * 0.8, b: 1.1 * 0.6, tx: 40.0, ty: -15.0 };
         let src: Vec<[f64; 2]> = (0..15).map(|_| [rng.random_range(0.0..70.0), rng.random_range(0.0..70.0)]).collect();
         let (at, sigma, trials) = ([127.5, 127.5], 0.4, 4000);
