@@ -114,10 +114,13 @@ pub(crate) fn separable_blur(src: &[f32], w: usize, h: usize, kernel: &[f32]) ->
             padded[i] = row[0];
             padded[r + w + i] = row[w - 1];
         }
+        // Tap by tap over the whole row, so that the loop runs along x (and vectorizes); each
+        // pixel still sums its taps in kernel order.
         let out = &mut tmp[y * w..(y + 1) * w];
-        for (x, o) in out.iter_mut().enumerate() {
-            let win = &padded[x..x + kernel.len()];
-            *o = win.iter().zip(kernel).map(|(a, b)| a * b).sum();
+        for (k, &kv) in kernel.iter().enumerate() {
+            for (o, &v) in out.iter_mut().zip(&padded[k..k + w]) {
+                *o += kv * v;
+            }
         }
     }
     let mut dst = vec![0f32; w * h];

@@ -608,7 +608,10 @@ impl HashIndex {
         let reach = self.config.neighbourhood * frame.length;
         let mid = frame.midpoint();
         let bins = self.view();
-        let mut ids: Vec<u32> = Vec::with_capacity(1024);
+        let mut tally = TALLY.with(|t| t.take());
+        tally.prepare(self.bases.len());
+        let mut scratch: Vec<u32> = Vec::new();
+        let mut voters = 0u32;
         for (k, q) in eye.iter().enumerate() {
             if k == e1 || k == e2 {
                 continue;
@@ -618,48 +621,36 @@ impl HashIndex {
             if dx * dx + dy * dy > (reach * 1.02).powi(2) {
                 continue;
             }
+            if voters == Tally::MAX_VOTERS {
+                break;
+            }
+            voters += 1;
             let w = frame.coords(qp);
             let r = cfg.voting_k * voting_sigma(w, cfg.feature_sigma_px, frame.length);
             let class = corner_class(q.bisector as f64, frame.angle, phi);
-            let start = ids.len();
             stats.bins += self.keys.for_each_bin_near(w, r, phi, dphi, |bin| {
                 let bin = self.keys.with_class(bin, class);
-                match filter {
-                    None => bins.decode(bin as usize, &mut ids),
-                    Some(ranges) => bins.decode_ranges(bin as usize, ranges, &mut ids),
-                }
+                bins.read(bin as usize, filter, &mut scratch, |run| {
+                    stats.entries += run.len() as u64;
+                    tally.count(run, voters);
+                });
             }) as u64;
-            // One vote per eye point per basis, however many of its bins the basis fills.
-            let mine = &mut ids[start..];
-            stats.entries += mine.len() as u64;
-            radsort::sort(mine);
-            let mut last = u32::MAX;
-            let mut w = start;
-            for i in start..ids.len() {
-                if ids[i] != last {
-                    last = ids[i];
-                    ids[w] = last;
-                    w += 1;
-                }
-            }
-            ids.truncate(w);
         }
-        radsort::sort(&mut ids);
         let mut best: Vec<Vote> = Vec::new();
-        let mut i = 0;
-        while i < ids.len() {
-            let mut j = i;
-            while j < ids.len() && ids[j] == ids[i] {
-                j += 1;
-            }
-            let votes = (j - i) as u32;
+        tally.drain(|basis, votes| {
             if votes >= cfg.min_votes {
-                best.push(Vote { basis: ids[i], votes });
+                best.push(Vote { basis, votes });
             }
-            i = j;
+        });
+        TALLY.with(|t| t.set(tally));
+        // The most votes first, ties by basis id: a total order, so the answer does not depend on
+        // the order the bases got their votes in.
+        let order = |a: &Vote, b: &Vote| b.votes.cmp(&a.votes).then(a.basis.cmp(&b.basis));
+        if best.len() > cfg.max_candidates && cfg.max_candidates > 0 {
+            best.select_nth_unstable_by(cfg.max_candidates - 1, order);
         }
-        best.sort_by(|a, b| b.votes.cmp(&a.votes).then(a.basis.cmp(&b.basis)));
         best.truncate(cfg.max_candidates);
+        best.sort_unstable_by(order);
         out.extend(best);
     }
 
@@ -677,6 +668,66 @@ impl HashIndex {
     /// The feature orientations, radians mod 90°.
     pub fn orientations(&self) -> &[f32] {
         &self.orientations
+    }
+}
+
+thread_local! {
+    /// Each thread's tally, kept between votes so that it is allocated and zeroed once (4 bytes
+    /// a basis of the largest index the thread has voted in: 1.4 MiB for the standard map,
+    /// 125 MiB for 10,000 tiles).
+    static TALLY: std::cell::Cell<Tally> = const { std::cell::Cell::new(Tally { marks: Vec::new(), touched: Vec::new() }) };
+}
+
+/// Votes per basis, counted in place: a word per basis holding the number of eye points that
+/// voted for it (low 16 bits) and the last of them (high 16), so that an eye point whose bins
+/// hold a basis several times votes for it once. Every word is zero between votes.
+///
+/// Against sorting the ids each vote reads (which this replaced): the same votes, a query on the
+/// standard map × 0.86 the time, on 10,000 tiles no slower, though the tally there is a random
+/// access into 125 MiB per entry read (BENCHMARKS, "Cost").
+#[derive(Default)]
+struct Tally {
+    marks: Vec<u32>,
+    /// The bases with a vote, in the order they got their first.
+    touched: Vec<u32>,
+}
+
+impl Tally {
+    /// Eye points counted per vote, at most: the stamp's 16 bits. (A basis's neighbourhood holds
+    /// a few hundred eye points at the detector's density; the rest of a vote beyond this many
+    /// is not counted.)
+    const MAX_VOTERS: u32 = u16::MAX as u32;
+
+    /// Makes room for `bases` bases.
+    fn prepare(&mut self, bases: usize) {
+        if self.marks.len() < bases {
+            self.marks.resize(bases, 0);
+        }
+    }
+
+    /// Counts one vote of the `point`-th voting eye point (1-based, ≤ [`Self::MAX_VOTERS`]) for
+    /// each basis in `ids`.
+    fn count(&mut self, ids: &[u32], point: u32) {
+        for &id in ids {
+            let Some(m) = self.marks.get_mut(id as usize) else { continue };
+            if *m >> 16 != point {
+                if *m == 0 {
+                    self.touched.push(id);
+                }
+                *m = (point << 16) | ((*m & 0xffff) + 1);
+            }
+        }
+    }
+
+    /// Hands each basis with a vote and its count to `f`, and clears the tally.
+    fn drain(&mut self, mut f: impl FnMut(u32, u32)) {
+        for &id in &self.touched {
+            if let Some(m) = self.marks.get_mut(id as usize) {
+                f(id, *m & 0xffff);
+                *m = 0;
+            }
+        }
+        self.touched.clear();
     }
 }
 
@@ -704,6 +755,27 @@ impl MemoryAccount {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_tally_counts_each_eye_point_once_per_basis_and_is_clear_after_draining() {
+        let mut tally = Tally::default();
+        tally.prepare(10);
+        // Point 1's bins hold basis 3 three times and basis 7 once; point 2's hold 3 and 9.
+        tally.count(&[3, 7, 3], 1);
+        tally.count(&[3], 1);
+        tally.count(&[9, 3], 2);
+        let mut got = Vec::new();
+        tally.drain(|b, v| got.push((b, v)));
+        got.sort_unstable();
+        assert_eq!(got, vec![(3, 2), (7, 1), (9, 1)]);
+        assert!(tally.marks.iter().all(|&m| m == 0) && tally.touched.is_empty());
+        // Reused for a larger index, it starts from nothing; ids beyond it are ignored.
+        tally.prepare(20);
+        tally.count(&[15, 3, 99], 1);
+        let mut got = Vec::new();
+        tally.drain(|b, v| got.push((b, v)));
+        assert_eq!(got, vec![(15, 1), (3, 1)]);
+    }
 
     #[test]
     fn buckets_find_every_point_near_a_centre_however_sparse_the_points() {

@@ -389,25 +389,32 @@ pub(crate) enum BinsView<'a> {
 }
 
 impl BinsView<'_> {
-    /// Appends bin `b`'s ids to `out`.
-    pub(crate) fn decode(&self, b: usize, out: &mut Vec<u32>) {
-        match self {
-            Self::Plain(p) => out.extend_from_slice(p.run(b)),
-            Self::Packed(p, codes) => p.decode(codes, b, out),
-        }
-    }
-
-    /// Appends bin `b`'s ids that lie in any of `ranges` (ascending, disjoint) to `out`.
-    pub(crate) fn decode_ranges(&self, b: usize, ranges: &[std::ops::Range<u32>], out: &mut Vec<u32>) {
-        match self {
-            Self::Plain(p) => {
+    /// Hands bin `b`'s ids, or those that lie in any of `ranges` (ascending, disjoint), to `f`
+    /// in runs: plain words where they lie, the code decoded into `scratch` (cleared first).
+    pub(crate) fn read(
+        &self,
+        b: usize,
+        ranges: Option<&[std::ops::Range<u32>]>,
+        scratch: &mut Vec<u32>,
+        mut f: impl FnMut(&[u32]),
+    ) {
+        match (self, ranges) {
+            (Self::Plain(p), None) => f(p.run(b)),
+            (Self::Plain(p), Some(ranges)) => {
                 let run = p.run(b);
                 for r in ranges {
                     let (i, j) = (run.partition_point(|&id| id < r.start), run.partition_point(|&id| id < r.end));
-                    out.extend_from_slice(&run[i..j.max(i)]);
+                    f(&run[i..j.max(i)]);
                 }
             }
-            Self::Packed(p, codes) => p.decode_ranges(codes, b, ranges, out),
+            (Self::Packed(p, codes), ranges) => {
+                scratch.clear();
+                match ranges {
+                    None => p.decode(codes, b, scratch),
+                    Some(ranges) => p.decode_ranges(codes, b, ranges, scratch),
+                }
+                f(scratch);
+            }
         }
     }
 }
@@ -467,14 +474,16 @@ mod tests {
             let (p, codes) = packed(&bins);
             let plain = PlainBins::unpack_if_small(&p, &codes).unwrap();
             let (a, b) = (BinsView::Packed(&p, &codes), BinsView::Plain(&plain));
+            let ranges = [lo..lo.saturating_add(len), lo.saturating_add(len).saturating_add(7)..u32::MAX];
+            let collect = |view: &BinsView, bin: usize, ranges: Option<&[std::ops::Range<u32>]>| {
+                let (mut got, mut scratch) = (Vec::new(), Vec::new());
+                view.read(bin, ranges, &mut scratch, |run| got.extend_from_slice(run));
+                got
+            };
             for bin in 0..bins.len() + 1 {
-                let (mut x, mut y) = (Vec::new(), Vec::new());
-                a.decode(bin, &mut x);
-                b.decode(bin, &mut y);
-                let ranges = [lo..lo.saturating_add(len), lo.saturating_add(len).saturating_add(7)..u32::MAX];
-                a.decode_ranges(bin, &ranges, &mut x);
-                b.decode_ranges(bin, &ranges, &mut y);
-                prop_assert_eq!(x, y);
+                prop_assert_eq!(collect(&a, bin, None), bins.get(bin).cloned().unwrap_or_default());
+                prop_assert_eq!(collect(&a, bin, Some(&ranges)), collect(&b, bin, Some(&ranges)));
+                prop_assert_eq!(collect(&a, bin, None), collect(&b, bin, None));
             }
         }
 

@@ -1,19 +1,23 @@
 //! Displacements under which the map repeats itself near a pose: where a view of repeated
 //! structure (an array, a row of pads, a block placed twice) matches the map again.
 
+// Tens of thousands of look-ups per decision: a fast hash (foldhash), not SipHash. Nothing here
+// depends on the maps' iteration order.
+use foldhash::{HashMap, HashMapExt};
+
 /// Two map points this close are the same point, map px.
 pub(crate) const REPEAT_PX: f64 = 1.0;
 
 /// Points in square cells of [`BIN_PX`], for "is there a point near here?" look-ups.
 pub(crate) struct PointGrid {
     points: Vec<[f64; 2]>,
-    cells: std::collections::HashMap<(i64, i64), Vec<u32>>,
+    cells: HashMap<(i64, i64), Vec<u32>>,
 }
 
 impl PointGrid {
     /// `points`, in cells.
     pub fn new(points: Vec<[f64; 2]>) -> Self {
-        let mut cells: std::collections::HashMap<(i64, i64), Vec<u32>> = std::collections::HashMap::new();
+        let mut cells: HashMap<(i64, i64), Vec<u32>> = HashMap::new();
         for (i, &p) in points.iter().enumerate() {
             cells.entry(Self::key(p)).or_default().push(i as u32);
         }
@@ -56,7 +60,7 @@ type Bin = (usize, [f64; 2]);
 /// and −d alike) that recur most often, at least `floor` times each, most frequent first: counted
 /// in bins of [`BIN_PX`], each the mean of its pairs.
 pub(crate) fn frequent_displacements(points: &[[f64; 2]], reach: f64, floor: usize, n: usize) -> Vec<[f64; 2]> {
-    let mut hist: std::collections::HashMap<(i64, i64), Bin> = std::collections::HashMap::new();
+    let mut hist: HashMap<(i64, i64), Bin> = HashMap::new();
     for (i, p) in points.iter().enumerate() {
         for q in &points[i + 1..] {
             let d = [q[0] - p[0], q[1] - p[1]];
