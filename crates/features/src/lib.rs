@@ -19,11 +19,13 @@
 //!
 //! What does not belong here: anything that knows about maps, bases or hashing.
 
+mod blur;
 mod detect;
 mod edges;
 mod image;
 mod tiled;
 
+pub use blur::{blur_sigma_px, unsharp_mask};
 pub use detect::{detect_corners, wrap_quarter, Corner, DetectorConfig};
 pub use edges::{
     accepted_bins, accepted_bins_at, bin_position, edge_samples, EdgeConfig, EdgeRaster, EdgeSample, ORIENTATION_BINS,

@@ -1,7 +1,10 @@
 //! Localization: features → bases → votes → verification → decision.
 
 use serde::{Deserialize, Serialize};
-use waferloc_features::{detect_corners, edge_samples, Corner, DetectorConfig, EdgeConfig, EdgeRaster, GrayImage};
+use waferloc_features::{
+    blur_sigma_px, detect_corners, edge_samples, unsharp_mask, Corner, DetectorConfig, EdgeConfig, EdgeRaster,
+    GrayImage,
+};
 use waferloc_hash::{select_bases, Vote, VoteConfig, VoteStats};
 use waferloc_quadtree::Region;
 use waferloc_verify::{
@@ -83,6 +86,31 @@ pub struct LocalizerConfig {
     /// (`docs/BENCHMARKS.md`, "Predicted precision").
     #[serde(default = "default_shared_error")]
     pub shared_error: SharedError,
+    /// An eye-point out of focus is sharpened before its corners and edges are read (never the
+    /// map): when its edges' blur ([`waferloc_features::blur_sigma_px`]) is at least
+    /// `min_blur_px`, by an unsharp mask of that σ. Out of focus, a view loses the corners of thin
+    /// lines and narrow gaps first; sharpening gives some of them back (`docs/BENCHMARKS.md`,
+    /// "Sharpening blurred eye-points"). Default: from 0.9 px, amount 2.5; `None`: off.
+    #[serde(default = "default_eye_sharpening")]
+    pub eye_sharpening: Option<Sharpening>,
+}
+
+/// Blur beyond this is sharpened as this much, eye px: an estimate of a view without edges worth
+/// the name (noise, a blank area) may come out large.
+const MAX_SHARPENED_BLUR_PX: f32 = 3.0;
+
+/// See [`LocalizerConfig::eye_sharpening`]: `v + amount · (v − G_σ * v)`, σ the eye-point's own
+/// blur.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Sharpening {
+    /// Eye-points whose edges are blurred less than this are left as they are, eye px.
+    pub min_blur_px: f64,
+    /// How much of the difference from the blurred image is added back.
+    pub amount: f64,
+}
+
+fn default_eye_sharpening() -> Option<Sharpening> {
+    Some(Sharpening { min_blur_px: 0.9, amount: 2.5 })
 }
 
 /// See [`LocalizerConfig::shared_error`].
@@ -121,6 +149,7 @@ impl Default for LocalizerConfig {
             edge_screened_candidates: default_edge_screened_candidates(),
             edge_rescue_log10: None,
             shared_error: default_shared_error(),
+            eye_sharpening: default_eye_sharpening(),
         }
     }
 }
@@ -182,6 +211,14 @@ impl LocalizerConfig {
         {
             if !(x.is_finite() && x >= 0.0) {
                 return bad(f, x);
+            }
+        }
+        if let Some(s) = self.eye_sharpening {
+            if !(s.min_blur_px.is_finite() && s.min_blur_px > 0.0) {
+                return bad("eye_sharpening.min_blur_px", s.min_blur_px);
+            }
+            if !(s.amount.is_finite() && (0.0..=10.0).contains(&s.amount)) {
+                return bad("eye_sharpening.amount", s.amount);
             }
         }
         Ok(())
@@ -452,6 +489,11 @@ impl<'m> Localizer<'m> {
         let cfg = &self.config;
         let k_max = cfg.max_bases;
         let field = (eye.width(), eye.height());
+        let blur = cfg.eye_sharpening.and_then(|s| Some((s, blur_sigma_px(eye)?)));
+        let sharpened = blur
+            .filter(|(s, blur)| *blur as f64 >= s.min_blur_px)
+            .map(|(s, blur)| unsharp_mask(eye, blur.min(MAX_SHARPENED_BLUR_PX), s.amount as f32));
+        let eye = sharpened.as_ref().unwrap_or(eye);
         let corners: Vec<Corner> = detect_corners(eye, &cfg.detector)?;
         let mut trace = Trace {
             answers: Vec::with_capacity(k_max),

@@ -9,7 +9,7 @@ use std::sync::OnceLock;
 
 use waferloc::{
     Corner, DetectorConfig, Error, GrayImage, IndexConfig, Localization, Localizer, LocalizerConfig, MapConfig, Prior,
-    Region, SharedError, TileConfig, TileEntry, TileManifest, VerifyConfig, VoteConfig, WaferMap, Window,
+    Region, SharedError, Sharpening, TileConfig, TileEntry, TileManifest, VerifyConfig, VoteConfig, WaferMap, Window,
 };
 use waferloc_synth::{SynthConfig, VariationConfig, Wafer};
 
@@ -241,6 +241,17 @@ fn cases() -> Vec<Case> {
                 )
             }),
             Error("shared_error.center_px"),
+        ),
+        (
+            "sharpening by a negative amount",
+            Box::new(move || {
+                localize_with(
+                    constant(8, 8, 0.0),
+                    LocalizerConfig { eye_sharpening: Some(Sharpening { min_blur_px: 0.9, amount: -1.0 }), ..cfg() },
+                    Prior::default(),
+                )
+            }),
+            Error("eye_sharpening.amount"),
         ),
         (
             "NaN false-alarm threshold",

@@ -1,0 +1,162 @@
+//! How blurred an image is, and undoing part of it: an eye-point out of focus loses the corners of
+//! thin lines and narrow gaps, and an unsharp mask by its own blur gives some of them back.
+
+use crate::image::{gaussian_kernel, separable_blur, GrayImage};
+
+/// The two smoothings the estimate compares, px.
+const INNER_PX: f32 = 1.0;
+const OUTER_PX: f32 = 2.0;
+/// Edge pixels read: the strongest share of the ridges of the inner gradient.
+const STRONGEST_SHARE: f64 = 0.2;
+/// Fewer ridge pixels than this, no estimate.
+const MIN_RIDGES: usize = 50;
+
+/// The Gaussian blur σ (px) of the image's edges, if it has edges enough to tell: the median,
+/// over its strongest edge pixels, of what the ratio of the gradient magnitude after smoothing
+/// by 1 px and by 2 px says. A step edge of blur σ smoothed by s has a peak gradient
+/// ∝ 1 / √(σ² + s²), so the ratio R of the two peaks gives σ² = (2² − R²·1²) / (R² − 1).
+///
+/// Independent of contrast and polarity. Biased low where edges lie closer than about 4 px
+/// (thin lines, narrow gaps), whose gradients cancel under the wider smoothing.
+///
+/// ```
+/// use waferloc_features::{blur_sigma_px, unsharp_mask, GrayImage};
+/// // Squares of 16 px on a 128² field: sharp edges, then the same blurred by σ = 1.5 px.
+/// let px: Vec<f32> = (0..128 * 128).map(|i| if (i % 128 / 16 + i / 128 / 16) % 2 == 0 { 40.0 } else { 200.0 }).collect();
+/// let sharp = GrayImage::new(128, 128, px).unwrap();
+/// let blurred = unsharp_mask(&sharp, 1.5, -1.0); // an amount of −1 is the blur itself
+/// assert!(blur_sigma_px(&sharp).unwrap() < 0.7);
+/// assert!((blur_sigma_px(&blurred).unwrap() - 1.5).abs() < 0.3);
+/// ```
+pub fn blur_sigma_px(img: &GrayImage) -> Option<f32> {
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    if w < 8 || h < 8 {
+        return None;
+    }
+    let inner = gradient2(&separable_blur(img.pixels(), w, h, &gaussian_kernel(INNER_PX)), w, h);
+    let outer = gradient2(&separable_blur(img.pixels(), w, h, &gaussian_kernel(OUTER_PX)), w, h);
+    // Ridges of the inner gradient: maxima along x or y, 4 px from the border.
+    let mut ridges: Vec<(f32, usize)> = Vec::new();
+    for y in 4..h - 4 {
+        for x in 4..w - 4 {
+            let i = y * w + x;
+            let m = inner[i];
+            let across_x = m >= inner[i - 1] && m > inner[i + 1];
+            let across_y = m >= inner[i - w] && m > inner[i + w];
+            if m > 0.0 && (across_x || across_y) && outer[i] > 0.0 {
+                ridges.push((m, i));
+            }
+        }
+    }
+    if ridges.len() < MIN_RIDGES {
+        return None;
+    }
+    let keep = ((ridges.len() as f64 * STRONGEST_SHARE).ceil() as usize).max(MIN_RIDGES).min(ridges.len());
+    ridges.select_nth_unstable_by(keep - 1, |a, b| b.0.total_cmp(&a.0));
+    let mut sigma2: Vec<f32> = ridges[..keep]
+        .iter()
+        .map(|&(m, i)| {
+            // Squared magnitudes: R² is their ratio.
+            let r2 = m / outer[i];
+            if r2 <= 1.0 {
+                f32::INFINITY
+            } else {
+                ((OUTER_PX * OUTER_PX - r2 * INNER_PX * INNER_PX) / (r2 - 1.0)).max(0.0)
+            }
+        })
+        .collect();
+    let mid = sigma2.len() / 2;
+    let s2 = *sigma2.select_nth_unstable_by(mid, f32::total_cmp).1;
+    s2.is_finite().then(|| s2.sqrt())
+}
+
+/// Squared central-difference gradient magnitude, zero on the border.
+fn gradient2(smooth: &[f32], w: usize, h: usize) -> Vec<f32> {
+    let mut m2 = vec![0f32; w * h];
+    for y in 1..h - 1 {
+        for x in 1..w - 1 {
+            let i = y * w + x;
+            let (gx, gy) = (0.5 * (smooth[i + 1] - smooth[i - 1]), 0.5 * (smooth[i + w] - smooth[i - w]));
+            m2[i] = gx * gx + gy * gy;
+        }
+    }
+    m2
+}
+
+/// The image sharpened by an unsharp mask: `v + amount · (v − G_σ * v)`, clipped to the grey
+/// range of `img`.
+pub fn unsharp_mask(img: &GrayImage, sigma_px: f32, amount: f32) -> GrayImage {
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    if w == 0 || h == 0 || sigma_px.is_nan() || sigma_px <= 0.0 {
+        return img.clone();
+    }
+    let smooth = separable_blur(img.pixels(), w, h, &gaussian_kernel(sigma_px));
+    // Overshoot is clipped to the image's own grey range: rings beside strong edges would
+    // otherwise make corners of their own.
+    let (lo, hi) = img.pixels().iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+    let px = img.pixels().iter().zip(&smooth).map(|(&v, &s)| (v + amount * (v - s)).clamp(lo, hi)).collect();
+    GrayImage::new(img.width(), img.height(), px).unwrap_or_else(|_| img.clone())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Rectangles of 12–40 px at random places, grey levels 40 and 200, blurred by `sigma`.
+    fn layout(sigma: f32, seed: u64) -> GrayImage {
+        let (w, h) = (160usize, 160usize);
+        let mut state = seed;
+        let mut next = |n: usize| {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 33) as usize % n
+        };
+        let mut px = vec![40f32; w * h];
+        for _ in 0..12 {
+            let (x0, y0, rw, rh) = (next(w - 40), next(h - 40), 12 + next(28), 12 + next(28));
+            for y in y0..y0 + rh {
+                for x in x0..x0 + rw {
+                    px[y * w + x] = 200.0;
+                }
+            }
+        }
+        let px = if sigma > 0.0 { separable_blur(&px, w, h, &gaussian_kernel(sigma)) } else { px };
+        GrayImage::new(w as u32, h as u32, px).unwrap()
+    }
+
+    #[test]
+    fn the_estimate_follows_the_blur_whatever_the_contrast_and_polarity() {
+        for seed in 1..4 {
+            let mut last = 0.0;
+            for sigma in [1.0f32, 1.5, 2.0] {
+                let img = layout(sigma, seed);
+                let got = blur_sigma_px(&img).unwrap();
+                assert!((got - sigma).abs() < 0.35, "seed {seed}: σ {sigma} estimated {got}");
+                assert!(got > last, "seed {seed}: the estimate grows with the blur");
+                last = got;
+                // Inverted and at a third of the contrast: the same estimate.
+                let inverted: Vec<f32> = img.pixels().iter().map(|v| 300.0 - v / 3.0).collect();
+                let other = blur_sigma_px(&GrayImage::new(img.width(), img.height(), inverted).unwrap()).unwrap();
+                assert!((other - got).abs() < 1e-3, "seed {seed}: {other} against {got}");
+            }
+        }
+    }
+
+    #[test]
+    fn no_estimate_without_edges() {
+        assert_eq!(blur_sigma_px(&GrayImage::new(64, 64, vec![7.0; 64 * 64]).unwrap()), None);
+        assert_eq!(blur_sigma_px(&GrayImage::new(4, 4, vec![0.0; 16]).unwrap()), None);
+    }
+
+    #[test]
+    fn sharpening_steepens_edges_within_the_grey_range() {
+        let img = layout(1.5, 7);
+        let sharp = unsharp_mask(&img, 1.5, 2.5);
+        let (lo, hi) = img.pixels().iter().fold((f32::MAX, f32::MIN), |(l, h), &v| (l.min(v), h.max(v)));
+        assert!(sharp.pixels().iter().all(|v| (lo..=hi).contains(v)));
+        assert!(blur_sigma_px(&sharp).unwrap() < blur_sigma_px(&img).unwrap() - 0.3);
+        // Amount 0 changes nothing; a flat image stays flat.
+        assert_eq!(unsharp_mask(&img, 1.5, 0.0).pixels(), img.pixels());
+        let flat = GrayImage::new(9, 9, vec![3.0; 81]).unwrap();
+        assert!(unsharp_mask(&flat, 1.0, 2.0).pixels().iter().all(|&v| (v - 3.0).abs() < 1e-5));
+    }
+}
