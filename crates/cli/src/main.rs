@@ -50,6 +50,10 @@ struct SearchArgs {
     /// for more time (0, the default: verify in vote order; 48 is a good start).
     #[arg(long, default_value_t = 0)]
     screen: usize,
+    /// Read eye-points as they are: by default one whose edges are blurred by 0.9 px or more is
+    /// first sharpened by its own blur (more hits out of focus).
+    #[arg(long)]
+    no_sharpen: bool,
 }
 
 impl SearchArgs {
@@ -58,7 +62,13 @@ impl SearchArgs {
     }
 
     fn config(&self) -> LocalizerConfig {
-        LocalizerConfig { max_bases: self.bases, screened_candidates: self.screen, ..LocalizerConfig::default() }
+        let defaults = LocalizerConfig::default();
+        LocalizerConfig {
+            max_bases: self.bases,
+            screened_candidates: self.screen,
+            eye_sharpening: if self.no_sharpen { None } else { defaults.eye_sharpening },
+            ..defaults
+        }
     }
 }
 

@@ -140,6 +140,15 @@ fn build_info_and_locate_a_batch_in_both_formats_with_priors() {
     let screened = json_lines(&ok(&cmd.output().unwrap()));
     assert!(check_answers(&screened, &truth, [0.0, 0.0]) >= 5, "{screened:?}");
 
+    // So does reading the eye-points unsharpened.
+    let mut cmd = bin();
+    cmd.arg("locate").arg(&map).args(["--json", "--no-sharpen"]);
+    for (p, _) in &eyes {
+        cmd.arg(p);
+    }
+    let plain = json_lines(&ok(&cmd.output().unwrap()));
+    assert!(check_answers(&plain, &truth, [0.0, 0.0]) >= 5, "{plain:?}");
+
     // The readable table.
     let table = ok(&bin().arg("locate").arg(&map).arg(&eyes[0].0).arg(&eyes[1].0).output().unwrap());
     assert!(table.lines().count() == 3 && table.contains("status") && table.contains("found"), "{table}");
