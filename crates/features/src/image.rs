@@ -102,7 +102,7 @@ pub(crate) fn gaussian_kernel(sigma: f32) -> Vec<f32> {
 /// Convolves a `w × h` plane with `kernel` along x then y, clamping at the borders.
 ///
 /// # Runtime
-/// O(w·h·|kernel|); the vertical pass runs along rows so that it vectorises.
+/// O(w·h·|kernel|); both passes run along rows, tap by tap, so that they vectorise.
 pub(crate) fn separable_blur(src: &[f32], w: usize, h: usize, kernel: &[f32]) -> Vec<f32> {
     let r = kernel.len() / 2;
     let mut tmp = vec![0f32; w * h];

@@ -684,7 +684,8 @@ thread_local! {
 ///
 /// Against sorting the ids each vote reads (which this replaced): the same votes, a query on the
 /// standard map × 0.86 the time, on 10,000 tiles no slower, though the tally there is a random
-/// access into 125 MiB per entry read (BENCHMARKS, "Cost").
+/// access into 125 MiB per entry read (BENCHMARKS, "Sharpening blurred eye-points, and a
+/// faster vote").
 #[derive(Default)]
 struct Tally {
     marks: Vec<u32>,

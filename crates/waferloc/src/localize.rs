@@ -489,9 +489,10 @@ impl<'m> Localizer<'m> {
         let cfg = &self.config;
         let k_max = cfg.max_bases;
         let field = (eye.width(), eye.height());
-        let blur = cfg.eye_sharpening.and_then(|s| Some((s, blur_sigma_px(eye)?)));
-        let sharpened = blur
-            .filter(|(s, blur)| *blur as f64 >= s.min_blur_px)
+        let sharpened = cfg
+            .eye_sharpening
+            .and_then(|s| Some((s, blur_sigma_px(eye)?)))
+            .filter(|&(s, blur)| blur as f64 >= s.min_blur_px)
             .map(|(s, blur)| unsharp_mask(eye, blur.min(MAX_SHARPENED_BLUR_PX), s.amount as f32));
         let eye = sharpened.as_ref().unwrap_or(eye);
         let corners: Vec<Corner> = detect_corners(eye, &cfg.detector)?;
