@@ -34,8 +34,29 @@ pub struct EvalOptions {
     pub screen: usize,
     /// Poses pooled across bases verified after each basis (0: none; [`LocalizerConfig`]).
     pub pool: usize,
-    /// Corners' log10 false alarms from which edges may decide (none: never; [`LocalizerConfig`]).
-    pub edge_rescue: Option<f64>,
+    /// What the edges may do.
+    pub edges: EdgeOptions,
+}
+
+/// The edges' part in the answers, as the eval's flags set it ([`LocalizerConfig`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EdgeOptions {
+    /// Corners' log10 false alarms from which edges may decide (none: never).
+    pub rescue: Option<f64>,
+    /// Whether found poses are refined on the edges.
+    pub refinement: bool,
+}
+
+impl EdgeOptions {
+    /// From `--edge-rescue`, `--no-edge-rescue` and `--no-edge-refinement`: the localizer's
+    /// defaults unless a flag says otherwise.
+    pub fn new(rescue: Option<f64>, no_rescue: bool, no_refinement: bool) -> Self {
+        let d = LocalizerConfig::default();
+        Self {
+            rescue: if no_rescue { None } else { rescue.or(d.edge_rescue_log10) },
+            refinement: d.edge_refinement && !no_refinement,
+        }
+    }
 }
 
 impl EvalOptions {
@@ -44,7 +65,8 @@ impl EvalOptions {
         LocalizerConfig {
             screened_candidates: self.screen,
             pooled_verifications: self.pool,
-            edge_rescue_log10: self.edge_rescue,
+            edge_rescue_log10: self.edges.rescue,
+            edge_refinement: self.edges.refinement,
             ..LocalizerConfig::default()
         }
     }

@@ -106,10 +106,16 @@ enum Task {
         #[arg(long, default_value_t = 0)]
         pool: usize,
         /// Let the edges decide poses whose corners alone reach log10 expected false alarms at
-        /// most this but not the threshold (the localizer's `edge_rescue_log10`, e.g. -8; off by
-        /// default: such poses are less accurate).
-        #[arg(long, allow_negative_numbers = true)]
+        /// most this but not the threshold (the localizer's `edge_rescue_log10`; default -8).
+        #[arg(long, allow_negative_numbers = true, conflicts_with = "no_edge_rescue")]
         edge_rescue: Option<f64>,
+        /// Never let the edges decide (the localizer's `edge_rescue_log10: None`).
+        #[arg(long)]
+        no_edge_rescue: bool,
+        /// Report poses as the corners fit them, not refined on the edges (the localizer's
+        /// `edge_refinement: false`).
+        #[arg(long)]
+        no_edge_refinement: bool,
         /// With --incremental or --track: read the map from this file (built from the same seed
         /// and --map-size), or build it and write it there when the file does not exist yet.
         #[arg(long)]
@@ -172,9 +178,9 @@ fn parse_size(s: &str) -> Result<(u32, u32), String> {
 }
 
 /// The `--quick` gate's hit-rate floor: a little below the measured figure (docs/BENCHMARKS.md).
-const GATE_MIN_HIT: f64 = 0.64;
+const GATE_MIN_HIT: f64 = 0.655;
 /// The `--quick` gate's miss-rate ceiling.
-const GATE_MAX_MISS: f64 = 0.36;
+const GATE_MAX_MISS: f64 = 0.345;
 
 /// The workspace root (xtask lives one level below it).
 fn project_root() -> PathBuf {
@@ -205,7 +211,18 @@ fn main() -> Result<()> {
             ngc::run(&project_root(), seed, map_size, eyes.unwrap_or(300), timing_eyes.unwrap_or(30))
         }
         Task::Eval { map_file: Some(_), .. } => bail!("--map-file goes with --incremental or --track"),
-        Task::Eval { seed, map_size, diagnose: Some(n), variation, screen, pool, edge_rescue, .. } => eval::diagnose(
+        Task::Eval {
+            seed,
+            map_size,
+            diagnose: Some(n),
+            variation,
+            screen,
+            pool,
+            edge_rescue,
+            no_edge_rescue,
+            no_edge_refinement,
+            ..
+        } => eval::diagnose(
             &eval::EvalOptions {
                 seed,
                 eyes: 0,
@@ -216,7 +233,7 @@ fn main() -> Result<()> {
                 variation,
                 screen,
                 pool,
-                edge_rescue,
+                edges: eval::EdgeOptions::new(edge_rescue, no_edge_rescue, no_edge_refinement),
             },
             n,
         ),
@@ -233,8 +250,11 @@ fn main() -> Result<()> {
             screen,
             pool,
             edge_rescue,
+            no_edge_rescue,
+            no_edge_refinement,
             ..
         } => {
+            let edges = eval::EdgeOptions::new(edge_rescue, no_edge_rescue, no_edge_refinement);
             let opts = if quick {
                 eval::EvalOptions {
                     seed,
@@ -250,7 +270,7 @@ fn main() -> Result<()> {
                     variation: waferloc_synth::VariationConfig::full(),
                     screen,
                     pool,
-                    edge_rescue,
+                    edges,
                 }
             } else {
                 eval::EvalOptions {
@@ -263,7 +283,7 @@ fn main() -> Result<()> {
                     variation,
                     screen,
                     pool,
-                    edge_rescue,
+                    edges,
                 }
             };
             eval::run(&project_root(), &opts)

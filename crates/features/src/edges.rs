@@ -62,7 +62,7 @@ impl EdgeConfig {
     }
 }
 
-/// A point on an edge of the eye-point. Plain data.
+/// A point on an edge of the eye-point, to a fraction of a pixel across the edge. Plain data.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EdgeSample {
     /// x, px (pixel centres at integers).
@@ -78,10 +78,31 @@ pub struct EdgeSample {
 /// nearest of four directions): edges one pixel wide. Zero elsewhere and within two pixels of
 /// the border.
 struct Ridges {
+    width: usize,
     gx: Vec<f32>,
     gy: Vec<f32>,
+    /// Squared magnitude everywhere.
+    m2: Vec<f32>,
     /// Squared magnitude on the ridges, zero elsewhere.
     ridge2: Vec<f32>,
+}
+
+/// The step, in pixels along x and y, from a pixel with gradient `(gx, gy)` to its neighbour
+/// across the edge: along the nearest of four directions.
+#[inline]
+fn step_across(gx: f32, gy: f32) -> (isize, isize) {
+    // tan 22.5°: beyond it on either side of an axis, the gradient is nearer a diagonal.
+    const TAN_22_5: f32 = 0.414_213_56;
+    let (ax, ay) = (gx.abs(), gy.abs());
+    if ay <= TAN_22_5 * ax {
+        (1, 0)
+    } else if ax <= TAN_22_5 * ay {
+        (0, 1)
+    } else if (gx > 0.0) == (gy > 0.0) {
+        (1, 1)
+    } else {
+        (-1, 1)
+    }
 }
 
 impl Ridges {
@@ -99,29 +120,33 @@ impl Ridges {
                 m2[i] = gx[i] * gx[i] + gy[i] * gy[i];
             }
         }
-        // tan 22.5°: beyond it on either side of an axis, the gradient is nearer a diagonal.
-        const TAN_22_5: f32 = 0.414_213_56;
         let mut ridge2 = vec![0f32; w * h];
         for y in 2..h.saturating_sub(2) {
             for x in 2..w - 2 {
                 let i = y * w + x;
-                let (ax, ay) = (gx[i].abs(), gy[i].abs());
-                let step = if ay <= TAN_22_5 * ax {
-                    1
-                } else if ax <= TAN_22_5 * ay {
-                    w
-                } else if (gx[i] > 0.0) == (gy[i] > 0.0) {
-                    w + 1
-                } else {
-                    w - 1
-                };
+                let (sx, sy) = step_across(gx[i], gy[i]);
+                let step = (sy * w as isize + sx) as usize;
                 let m = m2[i];
                 if m > 0.0 && m >= m2[i - step] && m > m2[i + step] {
                     ridge2[i] = m;
                 }
             }
         }
-        Self { gx, gy, ridge2 }
+        Self { width: w, gx, gy, m2, ridge2 }
+    }
+
+    /// Where the edge through ridge pixel `i` crosses the line to its neighbours across it, px:
+    /// the peak of the parabola through the three gradient magnitudes (within half a step).
+    fn point(&self, i: usize) -> [f32; 2] {
+        let w = self.width;
+        let (sx, sy) = step_across(self.gx[i], self.gy[i]);
+        let (x, y) = ((i % w) as f32, (i / w) as f32);
+        let step = sy * w as isize + sx;
+        let at = |k: isize| self.m2[(i as isize + k) as usize].sqrt();
+        let (lo, mid, hi) = (at(-step), at(0), at(step));
+        let curvature = lo - 2.0 * mid + hi;
+        let t = if curvature < 0.0 { (0.5 * (lo - hi) / curvature).clamp(-0.5, 0.5) } else { 0.0 };
+        [x + t * sx as f32, y + t * sy as f32]
     }
 
     /// The gradient's direction modulo 180° at pixel `i`, radians in `[0, π)`.
@@ -180,7 +205,8 @@ pub fn edge_samples(img: &GrayImage, cfg: &EdgeConfig) -> Result<Vec<EdgeSample>
             }
             if best.1 != usize::MAX {
                 let i = best.1;
-                out.push(EdgeSample { x: (i % w) as f32, y: (i / w) as f32, orientation: ridges.orientation(i) });
+                let [x, y] = ridges.point(i);
+                out.push(EdgeSample { x, y, orientation: ridges.orientation(i) });
             }
         }
     }
@@ -233,8 +259,25 @@ pub fn accepted_bins(orientation: f64) -> u8 {
     accepted_bins_at(bin_position(orientation))
 }
 
+/// The side of the raster's line cells, map px: each holds one edge point to a fraction of a
+/// pixel, its strongest, as the eye-point's samples are taken.
+pub const LINE_CELL_PX: u32 = 4;
+
+/// A tile's edge points closer than this to one of its sides that is no side of the map are
+/// left to a tile that holds them deeper, px (its blur and ridges are cut there).
+const LINE_DEPTH_PX: i64 = 8;
+
+/// Line-cell code: a position in 1/48 px from a pixel before the cell's corner (a point lies up
+/// to half a pixel outside the cell of its pixel), a direction in π/255.
+const LINE_POSITION_STEPS: f64 = 48.0;
+const LINE_POSITION_ORIGIN_PX: f64 = -1.0;
+const LINE_DIRECTION_STEPS: f64 = 255.0;
+/// The direction code of an empty line cell.
+const NO_LINE: u8 = 255;
+
 /// A map's edges: per 2 × 2-px cell, a bit per direction bin that some edge pixel within one
-/// pixel of the cell has. Built tile by tile ([`EdgeRaster::add_tile`]).
+/// pixel of the cell has; and per [`LINE_CELL_PX`] cell, one edge point to a fraction of a pixel
+/// with its direction ([`EdgeRaster::line_near`]). Built tile by tile ([`EdgeRaster::add_tile`]).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EdgeRaster {
     cells_x: u32,
@@ -243,13 +286,50 @@ pub struct EdgeRaster {
     /// the time for the 10,000-tile map's 156 MiB).
     #[serde(with = "serde_bytes")]
     masks: Vec<u8>,
+    line_cells_x: u32,
+    line_cells_y: u32,
+    /// Three bytes per line cell: x and y about the cell, and the direction ([`NO_LINE`]: none).
+    #[serde(with = "serde_bytes")]
+    lines: Vec<u8>,
+}
+
+/// The unit normal of each line-cell direction code.
+fn line_normals() -> &'static [[f64; 2]; NO_LINE as usize] {
+    static NORMALS: std::sync::OnceLock<[[f64; 2]; NO_LINE as usize]> = std::sync::OnceLock::new();
+    NORMALS.get_or_init(|| {
+        std::array::from_fn(|code| {
+            let o = code as f64 * std::f64::consts::PI / LINE_DIRECTION_STEPS;
+            [o.cos(), o.sin()]
+        })
+    })
+}
+
+/// A map edge near a point ([`EdgeRaster::line_near`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EdgeLine {
+    /// A point on the edge, map px.
+    pub point: [f64; 2],
+    /// The unit normal: the gradient's direction, modulo 180°.
+    pub normal: [f64; 2],
+    /// The distance from the point asked about to the edge's line, px.
+    pub distance: f64,
 }
 
 impl EdgeRaster {
     /// An empty raster (no edges) over a `width × height`-px map.
     pub fn new(width: u32, height: u32) -> Self {
         let (cells_x, cells_y) = (width.div_ceil(RASTER_CELL_PX), height.div_ceil(RASTER_CELL_PX));
-        Self { cells_x, cells_y, masks: vec![0; cells_x as usize * cells_y as usize] }
+        let (line_cells_x, line_cells_y) = (width.div_ceil(LINE_CELL_PX), height.div_ceil(LINE_CELL_PX));
+        let mut lines = vec![0; 3 * line_cells_x as usize * line_cells_y as usize];
+        lines.iter_mut().skip(2).step_by(3).for_each(|d| *d = NO_LINE);
+        Self {
+            cells_x,
+            cells_y,
+            masks: vec![0; cells_x as usize * cells_y as usize],
+            line_cells_x,
+            line_cells_y,
+            lines,
+        }
     }
 
     /// Adds the edges of `tile`, whose top-left pixel is the map's `(x0, y0)` (which may lie off
@@ -267,14 +347,30 @@ impl EdgeRaster {
         let ridges = Ridges::new(tile, cfg.sigma_px);
         let t = ridges.threshold2(cfg);
         let c = RASTER_CELL_PX as i64;
+        // This tile's strongest edge pixel per line cell, among those it holds deep enough.
+        let lc = LINE_CELL_PX as i64;
+        let (lx0, ly0) = (x0.div_euclid(lc), y0.div_euclid(lc));
+        let lw = (x0 + w as i64 - 1).div_euclid(lc) - lx0 + 1;
+        let lh = (y0 + h as i64 - 1).div_euclid(lc) - ly0 + 1;
+        let mut strongest = vec![(0f32, usize::MAX); (lw * lh) as usize];
+        let (map_w, map_h) = (self.line_cells_x as i64 * lc, self.line_cells_y as i64 * lc);
+        let deep = |v: i64, lo: i64, len: i64, map_len: i64| {
+            (lo <= 0 || v - lo >= LINE_DEPTH_PX) && (lo + len >= map_len || lo + len - 1 - v >= LINE_DEPTH_PX)
+        };
         for y in 1..h - 1 {
             for x in 1..w - 1 {
                 let i = y * w + x;
                 if ridges.ridge2[i] < t {
                     continue;
                 }
-                let bit = 1u8 << bin_of(ridges.orientation(i) as f64);
                 let (mx, my) = (x0 + x as i64, y0 + y as i64);
+                if deep(mx, x0, w as i64, map_w) && deep(my, y0, h as i64, map_h) {
+                    let k = ((my.div_euclid(lc) - ly0) * lw + mx.div_euclid(lc) - lx0) as usize;
+                    if ridges.ridge2[i] > strongest[k].0 {
+                        strongest[k] = (ridges.ridge2[i], i);
+                    }
+                }
+                let bit = 1u8 << bin_of(ridges.orientation(i) as f64);
                 // The cells within a pixel of it (none when it lies off the map).
                 let (cx0, cx1) = ((mx - 1).div_euclid(c).max(0), (mx + 1).div_euclid(c).min(self.cells_x as i64 - 1));
                 let (cy0, cy1) = ((my - 1).div_euclid(c).max(0), (my + 1).div_euclid(c).min(self.cells_y as i64 - 1));
@@ -285,7 +381,68 @@ impl EdgeRaster {
                 }
             }
         }
+        // Each line cell keeps the first point a tile gives it.
+        for (k, &(_, i)) in strongest.iter().enumerate() {
+            if i == usize::MAX {
+                continue;
+            }
+            let (cx, cy) = (lx0 + k as i64 % lw, ly0 + k as i64 / lw);
+            if cx < 0 || cy < 0 || cx >= self.line_cells_x as i64 || cy >= self.line_cells_y as i64 {
+                continue;
+            }
+            let at = 3 * (cy * self.line_cells_x as i64 + cx) as usize;
+            if self.lines[at + 2] != NO_LINE {
+                continue;
+            }
+            let [px, py] = ridges.point(i);
+            // Map px within the cell; a sub-pixel point may lie a little outside it.
+            let code = |v: f64, cell: i64| {
+                ((v - (cell * lc) as f64 - LINE_POSITION_ORIGIN_PX) * LINE_POSITION_STEPS).round().clamp(0.0, 255.0)
+                    as u8
+            };
+            self.lines[at] = code(x0 as f64 + px as f64, cx);
+            self.lines[at + 1] = code(y0 as f64 + py as f64, cy);
+            let o = ridges.orientation(i) as f64 / std::f64::consts::PI * LINE_DIRECTION_STEPS;
+            self.lines[at + 2] = (o.round() as u32 % NO_LINE as u32) as u8;
+        }
         Ok(())
+    }
+
+    /// The map edge through a line cell within one cell of `p` (map px) whose direction lies
+    /// within `max_turn` (radians) of `orientation` (modulo 180°) and whose line passes nearest
+    /// `p`; `None` when there is none.
+    ///
+    /// # Runtime
+    /// Nine cells read.
+    pub fn line_near(&self, p: [f64; 2], orientation: f64, max_turn: f64) -> Option<EdgeLine> {
+        let lc = LINE_CELL_PX as f64;
+        let (cx, cy) = ((p[0] / lc).floor() as i64, (p[1] / lc).floor() as i64);
+        let want = [orientation.cos(), orientation.sin()];
+        let cos_max_turn = max_turn.min(std::f64::consts::FRAC_PI_2).cos();
+        let mut best: Option<EdgeLine> = None;
+        for y in (cy - 1).max(0)..=(cy + 1).min(self.line_cells_y as i64 - 1) {
+            for x in (cx - 1).max(0)..=(cx + 1).min(self.line_cells_x as i64 - 1) {
+                let at = 3 * (y * self.line_cells_x as i64 + x) as usize;
+                let code = self.lines[at + 2];
+                if code == NO_LINE {
+                    continue;
+                }
+                // The angle between the two directions, through |sin| and |cos| of the normals.
+                let normal = line_normals()[code as usize];
+                if (normal[0] * want[0] + normal[1] * want[1]).abs() < cos_max_turn {
+                    continue;
+                }
+                let point = [
+                    x as f64 * lc + LINE_POSITION_ORIGIN_PX + self.lines[at] as f64 / LINE_POSITION_STEPS,
+                    y as f64 * lc + LINE_POSITION_ORIGIN_PX + self.lines[at + 1] as f64 / LINE_POSITION_STEPS,
+                ];
+                let distance = ((p[0] - point[0]) * normal[0] + (p[1] - point[1]) * normal[1]).abs();
+                if best.is_none_or(|b| distance < b.distance) {
+                    best = Some(EdgeLine { point, normal, distance });
+                }
+            }
+        }
+        best
     }
 
     /// The direction bits at map point `p` (px); 0 outside the map.
@@ -311,13 +468,17 @@ impl EdgeRaster {
 
     /// Bytes held.
     pub fn bytes(&self) -> usize {
-        self.masks.len()
+        self.masks.len() + self.lines.len()
     }
 
     /// Checks that the cells cover a `width × height` map (for a raster read from a file).
     pub fn check(&self, width: u32, height: u32) -> Result<(), String> {
         let want = Self::new(width, height);
-        if (self.cells_x, self.cells_y) != (want.cells_x, want.cells_y) || self.masks.len() != want.masks.len() {
+        if (self.cells_x, self.cells_y, self.line_cells_x, self.line_cells_y)
+            != (want.cells_x, want.cells_y, want.line_cells_x, want.line_cells_y)
+            || self.masks.len() != want.masks.len()
+            || self.lines.len() != want.lines.len()
+        {
             return Err(format!("edge raster of {} × {} cells does not fit the map", self.cells_x, self.cells_y));
         }
         Ok(())
@@ -394,6 +555,8 @@ mod tests {
         }
         let differ = whole.masks.iter().zip(&tiled.masks).filter(|(a, b)| a != b).count();
         assert!(differ <= 8, "{differ} cells differ");
+        // Every tile holds a line cell deep inside one of them as the whole image does.
+        assert_eq!(tiled.lines, whole.lines);
         // A tile laid partly off the map adds what lies on it, and only that.
         let mut shifted = EdgeRaster::new(96, 96);
         shifted.add_tile(-40, -40, &img, &cfg).unwrap();
@@ -406,6 +569,36 @@ mod tests {
                 assert_eq!(m, 0, "cell ({cx}, {cy})");
             }
         }
+    }
+
+    #[test]
+    fn samples_find_an_edge_between_pixels() {
+        // A vertical step at x = 31.3 (pixel centres at integers), the pixel it crosses mixed.
+        let px: Vec<f32> = (0..64 * 64)
+            .map(|i| match i % 64 {
+                x if x < 31 => 10.0,
+                31 => 10.0 + 0.2 * 190.0,
+                _ => 200.0,
+            })
+            .collect();
+        let samples = edge_samples(&GrayImage::new(64, 64, px).unwrap(), &EdgeConfig::default()).unwrap();
+        assert!(samples.len() >= 10);
+        for s in &samples {
+            assert!((s.x - 31.3).abs() < 0.08, "an edge sample at x = {}", s.x);
+        }
+    }
+
+    #[test]
+    fn line_cells_give_the_edge_through_a_point() {
+        let raster = raster_of(&square(64, 20.0, 200.0));
+        // The square's left side lies between pixels 15 and 16; its gradient is horizontal.
+        let line = raster.line_near([14.0, 30.0], 0.0, 0.17).unwrap();
+        assert!((line.point[0] - 15.5).abs() < 0.08, "{line:?}");
+        assert!((line.distance - 1.5).abs() < 0.08 && line.normal[0].abs() > 0.999, "{line:?}");
+        // The same direction turned by 180° is the same edge; turned by 90°, there is none near.
+        assert_eq!(raster.line_near([14.0, 30.0], std::f64::consts::PI, 0.17), Some(line));
+        assert_eq!(raster.line_near([14.0, 30.0], std::f64::consts::FRAC_PI_2, 0.17), None);
+        assert_eq!(raster.line_near([32.0, 32.0], 0.0, 0.17), None);
     }
 
     #[test]

@@ -28,8 +28,8 @@ mod tiled;
 pub use blur::{blur_sigma_px, unsharp_mask};
 pub use detect::{detect_corners, wrap_quarter, Corner, DetectorConfig};
 pub use edges::{
-    accepted_bins, accepted_bins_at, bin_position, edge_samples, EdgeConfig, EdgeRaster, EdgeSample, ORIENTATION_BINS,
-    RASTER_CELL_PX,
+    accepted_bins, accepted_bins_at, bin_position, edge_samples, EdgeConfig, EdgeLine, EdgeRaster, EdgeSample,
+    LINE_CELL_PX, ORIENTATION_BINS, RASTER_CELL_PX,
 };
 pub use image::GrayImage;
 pub use tiled::detect_corners_tiled;

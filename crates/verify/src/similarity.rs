@@ -168,6 +168,89 @@ impl Similarity {
     }
 }
 
+impl Similarity {
+    /// The least-squares similarity that lays each point `src[i]` on the line through `on[i]`
+    /// with unit normal `normals[i]` (the distance across the line is the residual), together
+    /// with the point pairs `anchors` (source, destination), whose residuals count
+    /// `anchor_weight` times one line's per coordinate. `None` when they leave it undetermined.
+    ///
+    /// Lines fix a pose only across themselves: edges of two directions fix all of it, and the
+    /// anchors hold what parallel edges leave free.
+    ///
+    /// ```
+    /// use waferloc_verify::Similarity;
+    /// let s = Similarity { a: 0.9, b: 0.1, tx: 4.0, ty: -1.0 };
+    /// // Points on a square's sides, each side a line with its normal.
+    /// let mut src = Vec::new();
+    /// let (mut on, mut normals) = (Vec::new(), Vec::new());
+    /// for k in 0..40 {
+    ///     let t = k as f64 * 2.5;
+    ///     for (p, n) in [([t, 0.0], [0.0, 1.0]), ([t, 100.0], [0.0, 1.0]), ([0.0, t], [1.0, 0.0]), ([100.0, t], [1.0, 0.0])] {
+    ///         let q = s.apply(p);
+    ///         let m: [f64; 2] = [0.9 * n[0] - 0.1 * n[1], 0.1 * n[0] + 0.9 * n[1]];
+    ///         let len = m[0].hypot(m[1]);
+    ///         src.push(p);
+    ///         // Another point of the same line: moved along it.
+    ///         on.push([q[0] - 7.0 * m[1] / len, q[1] + 7.0 * m[0] / len]);
+    ///         normals.push([m[0] / len, m[1] / len]);
+    ///     }
+    /// }
+    /// let fit = Similarity::fit_to_lines(&src, &on, &normals, (&[], &[]), 0.0).unwrap();
+    /// assert!((fit.a - 0.9).abs() < 1e-9 && (fit.b - 0.1).abs() < 1e-9 && (fit.tx - 4.0).abs() < 1e-6);
+    /// ```
+    ///
+    /// # Runtime
+    /// O(n).
+    pub fn fit_to_lines(
+        src: &[[f64; 2]],
+        on: &[[f64; 2]],
+        normals: &[[f64; 2]],
+        anchors: (&[[f64; 2]], &[[f64; 2]]),
+        anchor_weight: f64,
+    ) -> Option<Self> {
+        let n = src.len().min(on.len()).min(normals.len());
+        let na = anchors.0.len().min(anchors.1.len());
+        if n + na < 2 {
+            return None;
+        }
+        // Centre the sources for conditioning: dst = A·(src − c) + t'.
+        let inv = 1.0 / (n + na) as f64;
+        let c = src[..n].iter().chain(&anchors.0[..na]).fold([0.0, 0.0], |c, p| [c[0] + p[0] * inv, c[1] + p[1] * inv]);
+        let mut m = nalgebra::Matrix4::<f64>::zeros();
+        let mut r = nalgebra::Vector4::<f64>::zeros();
+        for i in 0..n {
+            let (px, py) = (src[i][0] - c[0], src[i][1] - c[1]);
+            let [nx, ny] = normals[i];
+            let j = nalgebra::Vector4::new(nx * px + ny * py, ny * px - nx * py, nx, ny);
+            m += j * j.transpose();
+            r += j * (nx * on[i][0] + ny * on[i][1]);
+        }
+        let w = anchor_weight.max(0.0);
+        for i in 0..na {
+            let (px, py) = (anchors.0[i][0] - c[0], anchors.0[i][1] - c[1]);
+            for (j, y) in [
+                (nalgebra::Vector4::new(px, -py, 1.0, 0.0), anchors.1[i][0]),
+                (nalgebra::Vector4::new(py, px, 0.0, 1.0), anchors.1[i][1]),
+            ] {
+                m += w * j * j.transpose();
+                r += w * j * y;
+            }
+        }
+        // Undetermined: the smallest eigenvalue, against the largest, as good as nothing.
+        let eig = m.symmetric_eigenvalues();
+        let (lo, hi) = eig.iter().fold((f64::INFINITY, 0f64), |(lo, hi), &e| (lo.min(e), hi.max(e)));
+        if lo.is_nan() || lo <= 1e-9 * hi {
+            return None;
+        }
+        let x = m.cholesky()?.solve(&r);
+        let (a, b) = (x[0], x[1]);
+        if !(a.is_finite() && b.is_finite() && x[2].is_finite() && x[3].is_finite()) || a * a + b * b <= 1e-24 {
+            return None;
+        }
+        Some(Self { a, b, tx: x[2] - (a * c[0] - b * c[1]), ty: x[3] - (b * c[0] + a * c[1]) })
+    }
+}
+
 /// How precisely a least-squares similarity fit is determined by the points it was fitted on
 /// ([`fit_precision`]): standard deviations from the residuals' spread and the points' layout.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -213,6 +296,17 @@ pub fn fit_precision(src: &[[f64; 2]], rms: f64, at: [f64; 2]) -> Option<FitPrec
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn parallel_lines_alone_leave_a_pose_undetermined() {
+        let src: Vec<[f64; 2]> = (0..20).map(|k| [k as f64, (k % 3) as f64 * 10.0]).collect();
+        let normals = vec![[0.0, 1.0]; src.len()];
+        assert_eq!(Similarity::fit_to_lines(&src, &src, &normals, (&[], &[]), 0.0), None);
+        // A few point pairs hold what the lines leave free.
+        let anchors = ([[0.0, 0.0], [10.0, 5.0]], [[1.0, 0.0], [11.0, 5.0]]);
+        let fit = Similarity::fit_to_lines(&src, &src, &normals, (&anchors.0, &anchors.1), 1.0).unwrap();
+        assert!((fit.tx - 1.0).abs() < 1e-9 && fit.ty.abs() < 1e-9 && (fit.a - 1.0).abs() < 1e-9, "{fit:?}");
+    }
+
     use super::*;
     use proptest::prelude::*;
 

@@ -24,6 +24,25 @@ const TEST_SAMPLES: usize = 1024;
 pub(crate) struct EyeEdges {
     screen: Vec<([f64; 2], f32)>,
     test: Vec<([f64; 2], f32)>,
+    /// The test subset's directions, radians modulo 180°, for the refinement.
+    test_orientations: Vec<f64>,
+}
+
+/// The edge refinement's matching tolerance per round, eye px (times the pose's scale on the map).
+const REFINE_TOLERANCES_PX: [f64; 4] = [1.5, 1.0, 0.75, 0.75];
+/// A map edge is the same edge as an eye sample when their directions agree this closely, radians.
+const REFINE_MAX_TURN: f64 = 0.17;
+/// Fewer edges matched than this: no refinement.
+const REFINE_MIN_EDGES: usize = 24;
+/// One corner match counts as this many edge distances, per coordinate.
+const REFINE_ANCHOR_WEIGHT: f64 = 0.2;
+
+/// A pose refined on the edges ([`EyeEdges::refine`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct Refined {
+    pub transform: Similarity,
+    /// Edge samples matched in the last round.
+    pub edges: usize,
 }
 
 /// What the edges say about one pose.
@@ -49,7 +68,45 @@ impl EyeEdges {
                 .map(|s| ([s.x as f64, s.y as f64], bin_position(s.orientation as f64)))
                 .collect()
         };
-        Self { screen: subset(SCREEN_SAMPLES), test: subset(TEST_SAMPLES) }
+        let step = samples.len().div_ceil(TEST_SAMPLES).max(1);
+        let test_orientations = samples.iter().step_by(step).map(|s| s.orientation as f64).collect();
+        Self { screen: subset(SCREEN_SAMPLES), test: subset(TEST_SAMPLES), test_orientations }
+    }
+
+    /// `eye_to_map` refined on the edges: each edge sample laid on the map edge of its direction
+    /// nearest to where the pose puts it (within [`REFINE_TOLERANCES_PX`], shrinking), the pose
+    /// refitted on the distances across those edges together with the corner matches `anchors`
+    /// (eye px, map px), [`REFINE_ANCHOR_WEIGHT`] each. The edges are many and unbiased where
+    /// blur and line-width bias shift the corners along their bisectors; the corners hold what
+    /// parallel edges leave free. `None` when too few edges are found.
+    pub(crate) fn refine(
+        &self,
+        raster: &EdgeRaster,
+        eye_to_map: &Similarity,
+        anchors: &[([f64; 2], [f64; 2])],
+    ) -> Option<Refined> {
+        let (eye_pts, map_pts): (Vec<[f64; 2]>, Vec<[f64; 2]>) = anchors.iter().copied().unzip();
+        let mut t = *eye_to_map;
+        let mut used = 0;
+        for tol in REFINE_TOLERANCES_PX {
+            let turn = t.b.atan2(t.a);
+            let reach = tol * t.scale();
+            let (mut src, mut on, mut normals) = (Vec::new(), Vec::new(), Vec::new());
+            for ((p, _), &o) in self.test.iter().zip(&self.test_orientations) {
+                let q = t.apply(*p);
+                if let Some(line) = raster.line_near(q, o + turn, REFINE_MAX_TURN).filter(|l| l.distance <= reach) {
+                    src.push(*p);
+                    on.push(line.point);
+                    normals.push(line.normal);
+                }
+            }
+            if src.len() < REFINE_MIN_EDGES {
+                return None;
+            }
+            used = src.len();
+            t = Similarity::fit_to_lines(&src, &on, &normals, (&eye_pts, &map_pts), REFINE_ANCHOR_WEIGHT)?;
+        }
+        Some(Refined { transform: t, edges: used })
     }
 
     /// True when there are too few samples to say anything.
@@ -63,21 +120,44 @@ impl EyeEdges {
         agreeing(&self.screen, raster, eye_to_map, to_beat)
     }
 
-    /// The test of `eye_to_map` on a `map_size` map: its agreement against that of wrong poses.
-    pub(crate) fn evidence(&self, raster: &EdgeRaster, eye_to_map: &Similarity, map_size: (u32, u32)) -> EdgeEvidence {
+    /// The test of `eye_to_map` on a `map_size` map: its agreement against that of wrong poses;
+    /// stopped as soon as its chance cannot come out at or below `wanted_log10` (∞: never): then `chance_log10` is a bound the chance is sure to exceed (> `wanted_log10`),
+    /// and the null's mean and spread are those of the wrong poses scored so far.
+    ///
+    /// The bound: every wrong pose's count is ≥ 0, so the null mean is at least the sum so far
+    /// over [`NULL_POSES`], and the spread at least the square root of that mean; the excess in
+    /// spreads, `(k − mean) / max(√mean, 1)`, falls as the mean grows.
+    pub(crate) fn evidence_within(
+        &self,
+        raster: &EdgeRaster,
+        eye_to_map: &Similarity,
+        map_size: (u32, u32),
+        wanted_log10: f64,
+    ) -> EdgeEvidence {
         let k = agreeing(&self.test, raster, eye_to_map, 0).unwrap_or(0);
-        let null: Vec<f64> = (0..NULL_POSES)
-            .map(|i| {
-                let c = [halton(i + 1, 2) * map_size.0 as f64, halton(i + 1, 3) * map_size.1 as f64];
-                // The same rotation and scale, the eye-point's origin moved to `c`.
-                let t = Similarity { tx: c[0], ty: c[1], ..*eye_to_map };
-                agreeing(&self.test, raster, &t, 0).unwrap_or(0) as f64
-            })
-            .collect();
-        let mean = null.iter().sum::<f64>() / null.len() as f64;
-        let var = null.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / (null.len() - 1) as f64;
-        // A floor on the spread: Poisson's, and one sample.
-        let sd = var.sqrt().max(mean.sqrt()).max(1.0);
+        let mut null = Vec::with_capacity(NULL_POSES);
+        let mut sum = 0.0;
+        for i in 0..NULL_POSES {
+            let c = [halton(i + 1, 2) * map_size.0 as f64, halton(i + 1, 3) * map_size.1 as f64];
+            // The same rotation and scale, the eye-point's origin moved to `c`.
+            let t = Similarity { tx: c[0], ty: c[1], ..*eye_to_map };
+            let n = agreeing(&self.test, raster, &t, 0).unwrap_or(0) as f64;
+            null.push(n);
+            sum += n;
+            let least_mean = sum / NULL_POSES as f64;
+            let bound = gaussian_tail_log10((k as f64 - least_mean) / least_mean.sqrt().max(1.0));
+            if bound > wanted_log10 {
+                let (mean, sd) = spread(&null);
+                return EdgeEvidence {
+                    samples: self.test.len(),
+                    agreeing: k,
+                    null_mean: mean,
+                    null_sd: sd,
+                    chance_log10: bound,
+                };
+            }
+        }
+        let (mean, sd) = spread(&null);
         let z = (k as f64 - mean) / sd;
         EdgeEvidence {
             samples: self.test.len(),
@@ -87,6 +167,13 @@ impl EyeEdges {
             chance_log10: gaussian_tail_log10(z),
         }
     }
+}
+
+/// The mean of the wrong poses' counts, and their spread with a floor: Poisson's, and one sample.
+fn spread(null: &[f64]) -> (f64, f64) {
+    let mean = null.iter().sum::<f64>() / null.len() as f64;
+    let var = null.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / (null.len().max(2) - 1) as f64;
+    (mean, var.sqrt().max(mean.sqrt()).max(1.0))
 }
 
 /// How many of `samples` agree with the map under `eye_to_map`, when more than `to_beat` do;
@@ -192,15 +279,36 @@ mod tests {
     }
 
     #[test]
+    fn refinement_lays_the_edges_back_on_the_map() {
+        let (raster, eye, _) = scene();
+        let truth = Similarity { a: 1.0, b: 0.0, tx: 100.0, ty: 140.0 };
+        // Off by most of a pixel and half a per cent, as a pose from few corners may be.
+        let rough = Similarity { a: 1.004, b: 0.003, tx: 100.6, ty: 139.5 };
+        let refined = eye.refine(&raster, &rough, &[]).unwrap();
+        let t = refined.transform;
+        assert!(refined.edges >= 60, "{refined:?}");
+        assert!((t.a - 1.0).abs() < 5e-4 && t.b.abs() < 5e-4, "{t:?}");
+        let centre = [63.5, 63.5];
+        let (got, want) = (t.apply(centre), truth.apply(centre));
+        assert!((got[0] - want[0]).hypot(got[1] - want[1]) < 0.05, "{got:?} against {want:?}");
+        // A pose far from any alignment finds too few edges to refine on, or stays far.
+        let wrong = Similarity { tx: 300.0, ty: 20.0, ..truth };
+        if let Some(r) = eye.refine(&raster, &wrong, &[]) {
+            let c = r.transform.apply(centre);
+            assert!((c[0] - want[0]).hypot(c[1] - want[1]) > 50.0);
+        }
+    }
+
+    #[test]
     fn the_true_pose_stands_out_and_a_wrong_one_does_not() {
         let (raster, eye, size) = scene();
         assert!(!eye.is_empty());
         let truth = Similarity { a: 1.0, b: 0.0, tx: 100.0, ty: 140.0 };
-        let at_truth = eye.evidence(&raster, &truth, size);
+        let at_truth = eye.evidence_within(&raster, &truth, size, f64::INFINITY);
         assert_eq!(at_truth.agreeing, at_truth.samples);
         assert!(at_truth.chance_log10 < -6.0, "{at_truth:?}");
         let wrong = Similarity { tx: 300.0, ty: 20.0, ..truth };
-        let elsewhere = eye.evidence(&raster, &wrong, size);
+        let elsewhere = eye.evidence_within(&raster, &wrong, size, f64::INFINITY);
         assert!(elsewhere.chance_log10 > -3.0, "{elsewhere:?}");
         let all = eye.screen(&raster, &truth, 0).unwrap();
         assert!(eye.screen(&raster, &wrong, 0).unwrap() < all / 2);

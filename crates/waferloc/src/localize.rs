@@ -74,16 +74,19 @@ pub struct LocalizerConfig {
     /// Edge rescue: a pose whose corners alone reach log10 expected false alarms at most this,
     /// but not `max_false_alarm_log10`, is accepted when its corners and edges together do (the
     /// edges' chance, measured against wrong poses, is added to the corners'). Such poses rest on
-    /// few corners and are less accurate (`docs/BENCHMARKS.md`: about two points more hits, the
-    /// position error's p95 from 0.30 to 0.33 px). Default `None`: edges never decide.
-    #[serde(default)]
+    /// few corners; the edge refinement (`edge_refinement`) makes them as accurate as the rest
+    /// (`docs/BENCHMARKS.md`, "Poses refined on the edges"). Default −8; `None`: edges never
+    /// decide.
+    #[serde(default = "default_edge_rescue_log10")]
     pub edge_rescue_log10: Option<f64>,
     /// The part of a pose's error that its inliers share and no number of them averages away,
     /// as standard deviations added in quadrature to the fit's own in `Found::center_sd_px`
     /// (map px) and `Found::scale_sd`: a layer's misregistration moves all its corners together,
-    /// blur and line-width bias move them along their bisectors. Default 0.15 px and 0.0005, with
-    /// which 95 % of the standard run's hits lie within the predicted 95 % bounds
-    /// (`docs/BENCHMARKS.md`, "Predicted precision").
+    /// blur and line-width bias move them along their bisectors. The fit's own part is the corner
+    /// fit's, which the edge refinement improves on, so this part is calibrated on the standard
+    /// run: default 0.10 px and 0.0001, with which 95 % of its hits' centres lie within the
+    /// predicted 95 % bound, and 97 % of their scales (`docs/BENCHMARKS.md`, "Predicted
+    /// precision").
     #[serde(default = "default_shared_error")]
     pub shared_error: SharedError,
     /// An eye-point out of focus is sharpened before its corners and edges are read (never the
@@ -93,6 +96,20 @@ pub struct LocalizerConfig {
     /// "Sharpening blurred eye-points"). Default: from 0.9 px, amount 2.5; `None`: off.
     #[serde(default = "default_eye_sharpening")]
     pub eye_sharpening: Option<Sharpening>,
+    /// The pose found is refined last on the eye-point's edges, laid across the map's edges
+    /// (the corner matches holding what parallel edges leave free): edges are many, and
+    /// unmoved by the blur that shifts corners along their bisectors. Needs a map built from
+    /// pixels. Default true.
+    #[serde(default = "default_edge_refinement")]
+    pub edge_refinement: bool,
+}
+
+fn default_edge_refinement() -> bool {
+    true
+}
+
+fn default_edge_rescue_log10() -> Option<f64> {
+    Some(-8.0)
 }
 
 /// Blur beyond this is sharpened as this much, eye px: an estimate of a view without edges worth
@@ -123,7 +140,7 @@ pub struct SharedError {
 }
 
 fn default_shared_error() -> SharedError {
-    SharedError { center_px: 0.15, scale: 0.0005 }
+    SharedError { center_px: 0.10, scale: 0.0001 }
 }
 
 fn default_edge_screened_candidates() -> usize {
@@ -147,9 +164,10 @@ impl Default for LocalizerConfig {
             pooled_verifications: 0,
             edges: EdgeConfig::default(),
             edge_screened_candidates: default_edge_screened_candidates(),
-            edge_rescue_log10: None,
+            edge_rescue_log10: default_edge_rescue_log10(),
             shared_error: default_shared_error(),
             eye_sharpening: default_eye_sharpening(),
+            edge_refinement: default_edge_refinement(),
         }
     }
 }
@@ -445,6 +463,8 @@ struct Scored {
     repeats: Option<Vec<[f64; 4]>>,
     /// log10 chance of its edge agreement by accident, once computed.
     edge_chance_log10: Option<f64>,
+    /// The pose refined on the edges, once computed (`Some(None)`: it could not be).
+    refined: Option<Option<Similarity>>,
 }
 
 impl<'m> Localizer<'m> {
@@ -711,6 +731,7 @@ impl<'m> Localizer<'m> {
             chance_log10: None,
             repeats: None,
             edge_chance_log10: None,
+            refined: None,
         });
     }
 
@@ -879,7 +900,12 @@ impl<'m> Localizer<'m> {
                 let t = scored[0].hypothesis.transform;
                 let e = *scored[0]
                     .edge_chance_log10
-                    .get_or_insert_with(|| eye_edges.evidence(raster, &t, size).chance_log10);
+                    // Only as far as it can still make up what the corners lack: the budget only
+                    // grows, so a chance that cannot do it now never will.
+                    .get_or_insert_with(|| {
+                        let wanted = cfg.max_false_alarm_log10 - best_nfa;
+                        eye_edges.evidence_within(raster, &t, size, wanted).chance_log10
+                    });
                 best_nfa += e;
             }
         }
@@ -911,19 +937,26 @@ impl<'m> Localizer<'m> {
             candidates.extend(repeats);
             return Localization::Ambiguous { candidates };
         }
-        found(best, best_nfa, eye.field(), &cfg.shared_error)
+        let best = &mut scored[0];
+        let refined = *best.refined.get_or_insert_with(|| {
+            edges
+                .filter(|_| cfg.edge_refinement)
+                .and_then(|(raster, e)| e.refine(raster, &best.hypothesis.transform, &best.matches))
+                .map(|r| r.transform)
+        });
+        found(best, best_nfa, eye.field(), &cfg.shared_error, refined)
     }
 }
 
-/// The answer `s`, with log10 expected false alarms `nfa`.
-fn found(s: &Scored, nfa: f64, field: (u32, u32), shared: &SharedError) -> Localization {
+/// The answer `s`, with log10 expected false alarms `nfa`, at `refined` when the pose was refined.
+fn found(s: &Scored, nfa: f64, field: (u32, u32), shared: &SharedError, refined: Option<Similarity>) -> Localization {
     let h = &s.hypothesis;
-    let t = h.transform;
+    let t = refined.unwrap_or(h.transform);
     let eye_points: Vec<[f64; 2]> = s.matches.iter().map(|&(e, _)| e).collect();
     let precision = fit_precision(&eye_points, h.rms_px, eye_center(field));
     Localization::Found(Found {
         transform: t.to_array(),
-        center: s.center,
+        center: t.apply(eye_center(field)),
         angle_deg: t.angle_deg(),
         scale: t.scale(),
         inliers: h.inliers.len(),

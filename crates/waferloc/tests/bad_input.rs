@@ -534,10 +534,10 @@ fn cases() -> Vec<Case> {
             "map file: another format version",
             Box::new(|| {
                 let mut b = map_file_bytes();
-                b[8..12].copy_from_slice(&7u32.to_le_bytes());
+                b[8..12].copy_from_slice(&99u32.to_le_bytes());
                 load(b)
             }),
-            Error("version 7"),
+            Error("version 99"),
         ),
         (
             "map file: hostile header length",
