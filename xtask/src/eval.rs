@@ -625,6 +625,9 @@ fn miss_reasons(records: &[Record], k: usize, eye_size: (u32, u32)) -> String {
                 };
                 (format!("not found: not verified ({band})"), *best_transform)
             }
+            Localization::NotFound(waferloc::NotFoundReason::EdgesDisagree { transform, .. }) => {
+                ("not found: corners and edges disagree (the corners' pose)".to_string(), Some(*transform))
+            }
             Localization::NotFound(reason) => {
                 let s = serde_json::to_value(reason)
                     .ok()

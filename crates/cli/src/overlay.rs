@@ -75,6 +75,13 @@ impl Pictures {
                         "not found: best candidate {best_inliers} inliers, 10^{best_false_alarm_log10:.1} false alarms expected"
                     ),
                 ),
+                NotFoundReason::EdgesDisagree { transform, corner_rms_px, refined_rms_px } => (
+                    vec![PoseMark { transform: *transform, colour: RED, label: "corners' pose, rejected".into() }],
+                    &[],
+                    format!(
+                        "not found: corners and edges disagree (corner matches {corner_rms_px:.2} px RMS, {refined_rms_px:.2} px refined on the edges)"
+                    ),
+                ),
                 other => (Vec::new(), &[], format!("not found: {}", serde_json::to_string(other).unwrap_or_default())),
             },
         };

@@ -102,6 +102,16 @@ pub struct LocalizerConfig {
     /// pixels. Default true.
     #[serde(default = "default_edge_refinement")]
     pub edge_refinement: bool,
+    /// A pose whose refinement on the edges moves its corner matches this many times farther
+    /// (RMS) than the corners' own fit is no answer: corners and edges disagree, as where a
+    /// periodic structure or a changed layer misleads one of them (`docs/BENCHMARKS.md`, "Poses
+    /// refined on the edges"). Default 1.3.
+    #[serde(default = "default_edge_disagreement_ratio")]
+    pub edge_disagreement_ratio: f64,
+}
+
+fn default_edge_disagreement_ratio() -> f64 {
+    1.3
 }
 
 fn default_edge_refinement() -> bool {
@@ -168,6 +178,7 @@ impl Default for LocalizerConfig {
             shared_error: default_shared_error(),
             eye_sharpening: default_eye_sharpening(),
             edge_refinement: default_edge_refinement(),
+            edge_disagreement_ratio: default_edge_disagreement_ratio(),
         }
     }
 }
@@ -219,6 +230,7 @@ impl LocalizerConfig {
             ("ambiguity_ratio", self.ambiguity_ratio),
             ("distinct_px", self.distinct_px),
             ("edge_rescue_log10", self.edge_rescue_log10.unwrap_or(0.0)),
+            ("edge_disagreement_ratio", self.edge_disagreement_ratio),
         ] {
             if !x.is_finite() {
                 return bad(f, x);
@@ -230,6 +242,9 @@ impl LocalizerConfig {
             if !(x.is_finite() && x >= 0.0) {
                 return bad(f, x);
             }
+        }
+        if self.edge_disagreement_ratio.is_nan() || self.edge_disagreement_ratio < 1.0 {
+            return bad("edge_disagreement_ratio", self.edge_disagreement_ratio);
         }
         if let Some(s) = self.eye_sharpening {
             if !(s.min_blur_px.is_finite() && s.min_blur_px > 0.0) {
@@ -304,6 +319,17 @@ pub enum NotFoundReason {
         /// an answer).
         #[serde(default, skip_serializing_if = "Option::is_none")]
         best_transform: Option<[f64; 4]>,
+    },
+    /// A pose passed the test, but refined on the edges it moves its own corner matches
+    /// `LocalizerConfig::edge_disagreement_ratio` times farther than the corners' fit does: the
+    /// two kinds of evidence disagree.
+    EdgesDisagree {
+        /// The corner matches' RMS distance under the corners' pose, map px.
+        corner_rms_px: f64,
+        /// … and under the pose refined on the edges.
+        refined_rms_px: f64,
+        /// The corners' pose, eye px → map px (for pictures: never an answer).
+        transform: [f64; 4],
     },
 }
 
@@ -944,8 +970,27 @@ impl<'m> Localizer<'m> {
                 .and_then(|(raster, e)| e.refine(raster, &best.hypothesis.transform, &best.matches))
                 .map(|r| r.transform)
         });
+        // Corners and edges that disagree on the pose: one of them is biased or misled (a
+        // periodic structure, a changed layer), and neither is to be trusted.
+        if let Some(r) = refined {
+            let (corner_rms_px, refined_rms_px) =
+                (rms_to(&best.matches, &best.hypothesis.transform), rms_to(&best.matches, &r));
+            if refined_rms_px > cfg.edge_disagreement_ratio * corner_rms_px {
+                return Localization::NotFound(NotFoundReason::EdgesDisagree {
+                    corner_rms_px,
+                    refined_rms_px,
+                    transform: best.hypothesis.transform.to_array(),
+                });
+            }
+        }
         found(best, best_nfa, eye.field(), &cfg.shared_error, refined)
     }
+}
+
+/// The RMS distance (map px) from each eye point of `matches` under `t` to its map point.
+fn rms_to(matches: &[([f64; 2], [f64; 2])], t: &Similarity) -> f64 {
+    let ss: f64 = matches.iter().map(|&(e, m)| dist(t.apply(e), m).powi(2)).sum();
+    (ss / matches.len().max(1) as f64).sqrt()
 }
 
 /// The answer `s`, with log10 expected false alarms `nfa`, at `refined` when the pose was refined.

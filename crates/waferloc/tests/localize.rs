@@ -127,6 +127,10 @@ fn degenerate_eye_points_are_not_found_and_bad_settings_are_errors() {
     assert!(Localizer::new(&map, bad).is_err());
     let bad = LocalizerConfig { edge_rescue_log10: Some(f64::NAN), ..LocalizerConfig::default() };
     assert!(Localizer::new(&map, bad).is_err());
+    for ratio in [0.9, f64::NAN] {
+        let bad = LocalizerConfig { edge_disagreement_ratio: ratio, ..LocalizerConfig::default() };
+        assert!(Localizer::new(&map, bad).is_err());
+    }
     let mut bad = LocalizerConfig::default();
     bad.verify.polish_tolerance_px = Some(-1.0);
     assert!(Localizer::new(&map, bad).is_err());
