@@ -267,9 +267,10 @@ pub const LINE_CELL_PX: u32 = 4;
 /// left to a tile that holds them deeper, px (its blur and ridges are cut there).
 const LINE_DEPTH_PX: i64 = 8;
 
-/// Line-cell code: a position in 1/48 px from a pixel before the cell's corner (a point lies up
-/// to half a pixel outside the cell of its pixel), a direction in π/255.
-const LINE_POSITION_STEPS: f64 = 48.0;
+/// Line-cell code: a position in 1/42 px from a pixel before the cell's corner (a point lies up
+/// to a pixel outside the cell of its pixel: half a pixel across the edge, half a pixel of a
+/// tile's place), a direction in π/255.
+const LINE_POSITION_STEPS: f64 = 42.0;
 const LINE_POSITION_ORIGIN_PX: f64 = -1.0;
 const LINE_DIRECTION_STEPS: f64 = 255.0;
 /// The direction code of an empty line cell.
@@ -332,14 +333,19 @@ impl EdgeRaster {
         }
     }
 
-    /// Adds the edges of `tile`, whose top-left pixel is the map's `(x0, y0)` (which may lie off
-    /// the map: what falls outside it is dropped). Tiles may overlap (a cell keeps every
+    /// Adds the edges of `tile`, whose top-left pixel lies at the map's `origin` (px, which may
+    /// lie off the map: what falls outside it is dropped). The direction bits go to the nearest
+    /// pixel, the line cells' points to their place. Tiles may overlap (a cell keeps every
     /// direction any tile found there); each finds its own threshold.
     ///
     /// # Runtime
     /// O(tile pixels).
-    pub fn add_tile(&mut self, x0: i64, y0: i64, tile: &GrayImage, cfg: &EdgeConfig) -> Result<(), FeatureError> {
+    pub fn add_tile(&mut self, origin: [f64; 2], tile: &GrayImage, cfg: &EdgeConfig) -> Result<(), FeatureError> {
         cfg.validate()?;
+        if !(origin[0].is_finite() && origin[1].is_finite()) {
+            return Err(FeatureError::InvalidConfig { field: "edge tile origin", value: origin[0] + origin[1] });
+        }
+        let (x0, y0) = (origin[0].round() as i64, origin[1].round() as i64);
         let (w, h) = (tile.width() as usize, tile.height() as usize);
         if w < 3 || h < 3 {
             return Ok(());
@@ -400,8 +406,8 @@ impl EdgeRaster {
                 ((v - (cell * lc) as f64 - LINE_POSITION_ORIGIN_PX) * LINE_POSITION_STEPS).round().clamp(0.0, 255.0)
                     as u8
             };
-            self.lines[at] = code(x0 as f64 + px as f64, cx);
-            self.lines[at + 1] = code(y0 as f64 + py as f64, cy);
+            self.lines[at] = code(origin[0] + px as f64, cx);
+            self.lines[at + 1] = code(origin[1] + py as f64, cy);
             let o = ridges.orientation(i) as f64 / std::f64::consts::PI * LINE_DIRECTION_STEPS;
             self.lines[at + 2] = (o.round() as u32 % NO_LINE as u32) as u8;
         }
@@ -521,7 +527,7 @@ mod tests {
     /// The raster of `img` read whole.
     fn raster_of(img: &GrayImage) -> EdgeRaster {
         let mut raster = EdgeRaster::new(img.width(), img.height());
-        raster.add_tile(0, 0, img, &EdgeConfig::default()).unwrap();
+        raster.add_tile([0.0, 0.0], img, &EdgeConfig::default()).unwrap();
         raster
     }
 
@@ -551,7 +557,7 @@ mod tests {
         let whole = raster_of(&img);
         let mut tiled = EdgeRaster::new(96, 96);
         for (x0, y0) in [(0, 0), (40, 0), (0, 40), (40, 40)] {
-            tiled.add_tile(x0, y0, &img.crop(x0, y0, 56, 56), &cfg).unwrap();
+            tiled.add_tile([x0 as f64, y0 as f64], &img.crop(x0, y0, 56, 56), &cfg).unwrap();
         }
         let differ = whole.masks.iter().zip(&tiled.masks).filter(|(a, b)| a != b).count();
         assert!(differ <= 8, "{differ} cells differ");
@@ -559,7 +565,7 @@ mod tests {
         assert_eq!(tiled.lines, whole.lines);
         // A tile laid partly off the map adds what lies on it, and only that.
         let mut shifted = EdgeRaster::new(96, 96);
-        shifted.add_tile(-40, -40, &img, &cfg).unwrap();
+        shifted.add_tile([-40.0, -40.0], &img, &cfg).unwrap();
         for (i, &m) in shifted.masks.iter().enumerate() {
             let (cx, cy) = (i % 48, i / 48);
             let want = whole.mask_at([(2 * cx + 80) as f64, (2 * cy + 80) as f64]);

@@ -273,7 +273,7 @@ mod tests {
         let map = GrayImage::new(w, h, px).unwrap();
         let cfg = EdgeConfig::default();
         let mut raster = EdgeRaster::new(w, h);
-        raster.add_tile(0, 0, &map, &cfg).unwrap();
+        raster.add_tile([0.0, 0.0], &map, &cfg).unwrap();
         let eye = map.crop(100, 140, 128, 128);
         (raster, EyeEdges::new(&edge_samples(&eye, &cfg).unwrap()), (w, h))
     }

@@ -118,7 +118,7 @@ impl WaferMap {
         let features =
             detect_corners_tiled(width, height, config.tile_px.max(64), &config.detector, |x0, y0, w, h| {
                 let img = tile(x0, y0, w, h)?;
-                edges.add_tile(x0.into(), y0.into(), &img, &config.edges)?;
+                edges.add_tile([x0.into(), y0.into()], &img, &config.edges)?;
                 Ok(img)
             })?;
         Ok(Self::from_features(width, height, pixel_size_um, config, features)?.with_edges(edges))

@@ -507,12 +507,13 @@ impl WaferMap {
             .zip(&sizes)
             .map(|((r, f), &(w, h))| PlacedTile { file: f.clone(), x: r.x0, y: r.y0, width: w, height: h })
             .collect();
-        // The edge raster: each tile read again, now that its place is known, and laid there to
-        // the nearest pixel (within the raster's tolerance of a pixel and a 2-px cell).
+        // The edge raster: each tile read again, now that its place is known, and laid there: its
+        // direction bits to the nearest pixel (within the raster's tolerance of a pixel and a
+        // 2-px cell), its line cells' points to the fraction of a pixel.
         let mut edges = EdgeRaster::new(width as u32, height as u32);
         for (index, (f, r)) in files.iter().zip(&placed).enumerate() {
             let img = read_image(f).map_err(|source| TileError::Image { index, source })?;
-            edges.add_tile(r.x0.round() as i64, r.y0.round() as i64, &img, &config.edges)?;
+            edges.add_tile([r.x0, r.y0], &img, &config.edges)?;
         }
         let map = WaferMap::from_features(width as u32, height as u32, manifest.pixel_size_um, config, features)?
             .with_edges(edges)
