@@ -32,6 +32,28 @@ struct Cli {
     task: Task,
 }
 
+/// What the edges may do in an evaluation.
+#[derive(clap::Args, Clone, Copy, Debug)]
+struct EdgeFlags {
+    /// Let the edges decide poses whose corners alone reach log10 expected false alarms at most
+    /// this but not the threshold (the localizer's `edge_rescue_log10`; default -8).
+    #[arg(long, allow_negative_numbers = true, conflicts_with = "no_edge_rescue")]
+    edge_rescue: Option<f64>,
+    /// Never let the edges decide (the localizer's `edge_rescue_log10: None`).
+    #[arg(long)]
+    no_edge_rescue: bool,
+    /// Report poses as the corners fit them, not refined on the edges (the localizer's
+    /// `edge_refinement: false`).
+    #[arg(long)]
+    no_edge_refinement: bool,
+}
+
+impl EdgeFlags {
+    fn options(self) -> eval::EdgeOptions {
+        eval::EdgeOptions::new(self.edge_rescue, self.no_edge_rescue, self.no_edge_refinement)
+    }
+}
+
 // Parsed once per run: the size of the eval variant costs nothing.
 #[allow(clippy::large_enum_variant)]
 #[derive(Subcommand)]
@@ -105,17 +127,8 @@ enum Task {
         /// on (the localizer's `pooled_verifications`; 0, the default, verifies none).
         #[arg(long, default_value_t = 0)]
         pool: usize,
-        /// Let the edges decide poses whose corners alone reach log10 expected false alarms at
-        /// most this but not the threshold (the localizer's `edge_rescue_log10`; default -8).
-        #[arg(long, allow_negative_numbers = true, conflicts_with = "no_edge_rescue")]
-        edge_rescue: Option<f64>,
-        /// Never let the edges decide (the localizer's `edge_rescue_log10: None`).
-        #[arg(long)]
-        no_edge_rescue: bool,
-        /// Report poses as the corners fit them, not refined on the edges (the localizer's
-        /// `edge_refinement: false`).
-        #[arg(long)]
-        no_edge_refinement: bool,
+        #[command(flatten)]
+        edges: EdgeFlags,
         /// With --incremental or --track: read the map from this file (built from the same seed
         /// and --map-size), or build it and write it there when the file does not exist yet.
         #[arg(long)]
@@ -211,18 +224,7 @@ fn main() -> Result<()> {
             ngc::run(&project_root(), seed, map_size, eyes.unwrap_or(300), timing_eyes.unwrap_or(30))
         }
         Task::Eval { map_file: Some(_), .. } => bail!("--map-file goes with --incremental or --track"),
-        Task::Eval {
-            seed,
-            map_size,
-            diagnose: Some(n),
-            variation,
-            screen,
-            pool,
-            edge_rescue,
-            no_edge_rescue,
-            no_edge_refinement,
-            ..
-        } => eval::diagnose(
+        Task::Eval { seed, map_size, diagnose: Some(n), variation, screen, pool, edges, .. } => eval::diagnose(
             &eval::EvalOptions {
                 seed,
                 eyes: 0,
@@ -233,7 +235,7 @@ fn main() -> Result<()> {
                 variation,
                 screen,
                 pool,
-                edges: eval::EdgeOptions::new(edge_rescue, no_edge_rescue, no_edge_refinement),
+                edges: edges.options(),
             },
             n,
         ),
@@ -249,12 +251,10 @@ fn main() -> Result<()> {
             variation,
             screen,
             pool,
-            edge_rescue,
-            no_edge_rescue,
-            no_edge_refinement,
+            edges,
             ..
         } => {
-            let edges = eval::EdgeOptions::new(edge_rescue, no_edge_rescue, no_edge_refinement);
+            let edges = edges.options();
             let opts = if quick {
                 eval::EvalOptions {
                     seed,
