@@ -60,16 +60,12 @@ pub(crate) struct EdgeEvidence {
 
 impl EyeEdges {
     pub(crate) fn new(samples: &[EdgeSample]) -> Self {
+        // Every k-th sample, k so that at most `n` are taken.
+        let spread = |n: usize| samples.iter().step_by(samples.len().div_ceil(n.max(1)).max(1));
         let subset = |n: usize| -> Vec<([f64; 2], f32)> {
-            let step = samples.len().div_ceil(n.max(1)).max(1);
-            samples
-                .iter()
-                .step_by(step)
-                .map(|s| ([s.x as f64, s.y as f64], bin_position(s.orientation as f64)))
-                .collect()
+            spread(n).map(|s| ([s.x as f64, s.y as f64], bin_position(s.orientation as f64))).collect()
         };
-        let step = samples.len().div_ceil(TEST_SAMPLES).max(1);
-        let test_orientations = samples.iter().step_by(step).map(|s| s.orientation as f64).collect();
+        let test_orientations = spread(TEST_SAMPLES).map(|s| s.orientation as f64).collect();
         Self { screen: subset(SCREEN_SAMPLES), test: subset(TEST_SAMPLES), test_orientations }
     }
 
