@@ -13,8 +13,10 @@
 //! there; [`EdgeRaster::agrees`] answers whether it does, in one look-up.
 //!
 //! An edge pixel is a ridge of the gradient magnitude across the edge (non-maximum suppression,
-//! as Canny's) whose magnitude reaches `relative_threshold` of the image's (or map tile's) 98th
-//! percentile of ridge magnitudes: relative, so it serves every contrast.
+//! as Canny's) whose magnitude reaches `relative_threshold` of the eye-point's 98th percentile of
+//! ridge magnitudes: relative, so it serves every contrast. A map tile holds strong and faint
+//! layers side by side, so the map's threshold is local: in each block, the lowest that a view
+//! holding the block would have, above the tile's noise.
 
 use serde::{Deserialize, Serialize};
 
@@ -164,6 +166,84 @@ impl Ridges {
         let k = (sample.len() - 1) * 98 / 100;
         let p98 = *sample.select_nth_unstable_by(k, f32::total_cmp).1;
         (cfg.relative_threshold * cfg.relative_threshold * p98).max(f32::MIN_POSITIVE)
+    }
+
+    /// The squared gradient magnitude at its 20th percentile over all pixels (read on every
+    /// seventh): in a layout, mostly flat, the noise's.
+    fn noise2(&self) -> f32 {
+        let mut sample: Vec<f32> = self.m2.iter().step_by(7).copied().collect();
+        if sample.is_empty() {
+            return 0.0;
+        }
+        let k = sample.len() / 5;
+        *sample.select_nth_unstable_by(k, f32::total_cmp).1
+    }
+
+    /// The squared magnitude an edge must reach, per [`LOCAL_BLOCK_PX`] block: what the
+    /// eye-point's own threshold ([`Ridges::threshold2`]) would be in the lowest of the views
+    /// [`LOCAL_WINDOW_BLOCKS`] blocks wide that hold the block, and at least [`LOCAL_FLOOR`]² of
+    /// the whole image's and [`NOISE_FLOOR`]² of its noise ([`Ridges::noise2`]). A map tile spans strong and faint layers; read
+    /// with one threshold its faint ones lose every edge, where an eye-point that sees only
+    /// them keeps theirs.
+    fn local_threshold2(&self, cfg: &EdgeConfig) -> LocalThreshold {
+        let (w, h) = (self.width, self.ridge2.len() / self.width.max(1));
+        let b = LOCAL_BLOCK_PX;
+        let (bw, bh) = (w.div_ceil(b).max(1), h.div_ceil(b).max(1));
+        let mut blocks: Vec<Vec<f32>> = vec![Vec::new(); bw * bh];
+        for (i, &m) in self.ridge2.iter().enumerate().filter(|(_, &m)| m > 0.0) {
+            blocks[(i / w) / b * bw + (i % w) / b].push(m);
+        }
+        let floor = (LOCAL_FLOOR * LOCAL_FLOOR * self.threshold2(cfg)).max(NOISE_FLOOR * NOISE_FLOOR * self.noise2());
+        let mut t = vec![f32::INFINITY; bw * bh];
+        let (ww, wh) = (LOCAL_WINDOW_BLOCKS.min(bw), LOCAL_WINDOW_BLOCKS.min(bh));
+        let mut window = Vec::new();
+        for wy in 0..=bh - wh {
+            for wx in 0..=bw - ww {
+                window.clear();
+                for y in wy..wy + wh {
+                    for x in wx..wx + ww {
+                        window.extend_from_slice(&blocks[y * bw + x]);
+                    }
+                }
+                if window.is_empty() {
+                    continue;
+                }
+                let k = (window.len() - 1) * 98 / 100;
+                let p98 = *window.select_nth_unstable_by(k, f32::total_cmp).1;
+                let v = (cfg.relative_threshold * cfg.relative_threshold * p98).max(floor);
+                for y in wy..wy + wh {
+                    for x in wx..wx + ww {
+                        t[y * bw + x] = t[y * bw + x].min(v);
+                    }
+                }
+            }
+        }
+        LocalThreshold { bw, t }
+    }
+}
+
+/// A map tile's edges are thresholded per block of this side, px ([`Ridges::local_threshold2`]).
+const LOCAL_BLOCK_PX: usize = 64;
+/// … as the views this many blocks wide that hold the block would threshold them (192 px: the
+/// least of the map that an eye-point shows, at the smallest scale served) …
+const LOCAL_WINDOW_BLOCKS: usize = 3;
+/// … never below this fraction of the tile's own threshold (in magnitude) …
+const LOCAL_FLOOR: f32 = 0.05;
+/// … nor below this multiple of the gradient's magnitude at its 20th percentile over all pixels
+/// (what flat areas show: the noise), so that a view of a flat area finds no edges in noise.
+/// Measured on the quick gate: 5, 8 and 12 give the same hits, and a floor of 0.05 alone,
+/// without this one, loses eight.
+const NOISE_FLOOR: f32 = 8.0;
+
+/// Squared thresholds per [`LOCAL_BLOCK_PX`] block, row by row.
+struct LocalThreshold {
+    bw: usize,
+    t: Vec<f32>,
+}
+
+impl LocalThreshold {
+    fn at(&self, x: usize, y: usize) -> f32 {
+        self.t[y / LOCAL_BLOCK_PX * self.bw + x / LOCAL_BLOCK_PX]
     }
 }
 
@@ -351,7 +431,7 @@ impl EdgeRaster {
             return Ok(());
         }
         let ridges = Ridges::new(tile, cfg.sigma_px);
-        let t = ridges.threshold2(cfg);
+        let t = ridges.local_threshold2(cfg);
         let c = RASTER_CELL_PX as i64;
         // This tile's strongest edge pixel per line cell, among those it holds deep enough.
         let lc = LINE_CELL_PX as i64;
@@ -366,7 +446,7 @@ impl EdgeRaster {
         for y in 1..h - 1 {
             for x in 1..w - 1 {
                 let i = y * w + x;
-                if ridges.ridge2[i] < t {
+                if ridges.ridge2[i] < t.at(x, y) {
                     continue;
                 }
                 let (mx, my) = (x0 + x as i64, y0 + y as i64);
@@ -574,6 +654,41 @@ mod tests {
             } else if cx >= 30 || cy >= 30 {
                 assert_eq!(m, 0, "cell ({cx}, {cy})");
             }
+        }
+    }
+
+    #[test]
+    fn a_faint_layer_keeps_its_edges_beside_a_strong_one() {
+        // A strong square at the top left, a faint one (a fifteenth of its contrast) at the
+        // bottom right, and faint noise everywhere: an eye-point that sees the faint square alone
+        // finds its edges, so the map must keep them too, and still no edges of noise.
+        let side = 512u32;
+        let mut s = 3u64;
+        let px: Vec<f32> = (0..side * side)
+            .map(|i| {
+                let (x, y) = (i % side, i / side);
+                s = s.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+                let noise = ((s >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 0.4;
+                let inside = |lo: u32, hi: u32| (lo..hi).contains(&x) && (lo..hi).contains(&y);
+                noise
+                    + if inside(40, 140) {
+                        200.0
+                    } else if inside(360, 460) {
+                        32.0
+                    } else {
+                        20.0
+                    }
+            })
+            .collect();
+        let raster = raster_of(&GrayImage::new(side, side, px).unwrap());
+        // The faint square's left side lies between pixels 359 and 360, its gradient horizontal.
+        for y in (370..450).step_by(10) {
+            assert!(raster.agrees([359.5, y as f64], 0.0), "the faint square's edge at y = {y}");
+        }
+        assert!(raster.agrees([39.5, 90.0], 0.0));
+        // Flat areas near either square hold no edge.
+        for p in [[250.0, 250.0], [300.0, 420.0], [200.0, 90.0]] {
+            assert_eq!(raster.mask_at(p), 0, "an edge of noise at {p:?}");
         }
     }
 
