@@ -57,18 +57,36 @@ impl EdgeOptions {
             refinement: d.edge_refinement && !no_refinement,
         }
     }
+
+    /// `cfg` with the edges' part set as these options say.
+    pub fn apply(self, cfg: LocalizerConfig) -> LocalizerConfig {
+        LocalizerConfig { edge_rescue_log10: self.rescue, edge_refinement: self.refinement, ..cfg }
+    }
+
+    /// The flags that ask for these options: empty for the localizer's defaults.
+    pub fn flags(self) -> String {
+        let d = LocalizerConfig::default();
+        let mut out = String::new();
+        match self.rescue {
+            None => out.push_str(" --no-edge-rescue"),
+            Some(r) if Some(r) != d.edge_rescue_log10 => out.push_str(&format!(" --edge-rescue {r}")),
+            Some(_) => {}
+        }
+        if self.refinement != d.edge_refinement {
+            out.push_str(" --no-edge-refinement");
+        }
+        out
+    }
 }
 
 impl EvalOptions {
     /// The localizer's configuration: the defaults, with the screening asked for.
     pub fn localizer_config(&self) -> LocalizerConfig {
-        LocalizerConfig {
+        self.edges.apply(LocalizerConfig {
             screened_candidates: self.screen,
             pooled_verifications: self.pool,
-            edge_rescue_log10: self.edges.rescue,
-            edge_refinement: self.edges.refinement,
             ..LocalizerConfig::default()
-        }
+        })
     }
 }
 

@@ -191,9 +191,9 @@ fn parse_size(s: &str) -> Result<(u32, u32), String> {
 }
 
 /// The `--quick` gate's hit-rate floor: a little below the measured figure (docs/BENCHMARKS.md).
-const GATE_MIN_HIT: f64 = 0.645;
+const GATE_MIN_HIT: f64 = 0.655;
 /// The `--quick` gate's miss-rate ceiling.
-const GATE_MAX_MISS: f64 = 0.355;
+const GATE_MAX_MISS: f64 = 0.345;
 
 /// The workspace root (xtask lives one level below it).
 fn project_root() -> PathBuf {
@@ -208,7 +208,9 @@ fn main() -> Result<()> {
             }
             synth::write_dataset(&out, SynthConfig { seed, map_size, ..SynthConfig::default() }, eyes, true)
         }
-        Task::Eval { seed, map_size, negatives: Some(n), .. } => negatives::run(&project_root(), seed, n, map_size),
+        Task::Eval { seed, map_size, negatives: Some(n), edges, .. } => {
+            negatives::run(&project_root(), seed, n, map_size, edges.options())
+        }
         Task::Eval { seed, map_size, incremental: Some(n), map_file, timing_eyes, .. } => incremental::incremental(
             &project_root(),
             seed,

@@ -13,7 +13,7 @@ use rayon::prelude::*;
 use waferloc::{GrayImage, Localization, Localizer, LocalizerConfig, MapConfig};
 use waferloc_synth::{ContentClass, SynthConfig, VariationConfig, VariationKind, Wafer};
 
-use crate::eval::{build_map, rate, score, Outcome};
+use crate::eval::{build_map, rate, score, EdgeOptions, Outcome};
 use crate::{progress, report};
 
 /// The kinds of negatives, drawn in turn.
@@ -44,6 +44,8 @@ impl Kind {
 
 /// One negative's result.
 struct Result1 {
+    /// The negative's number in the run (`KINDS` in turn).
+    index: u64,
     kind: Kind,
     answer: Localization,
     outcome: Outcome,
@@ -138,7 +140,9 @@ struct Wafers {
     obliterated: Wafer,
 }
 
-pub fn run(root: &Path, seed: u64, n: u64, map_size: (u32, u32)) -> Result<()> {
+/// Localizes `n` negatives; with the localizer's defaults (`edges` as no flag sets them) the
+/// table also replaces its section of `docs/BENCHMARKS.md`.
+pub fn run(root: &Path, seed: u64, n: u64, map_size: (u32, u32), edges: EdgeOptions) -> Result<()> {
     let base = SynthConfig { seed, map_size, ..SynthConfig::default() };
     let wafers = Wafers {
         seed,
@@ -156,7 +160,7 @@ pub fn run(root: &Path, seed: u64, n: u64, map_size: (u32, u32)) -> Result<()> {
     };
     eprintln!("building the {} × {} map of seed {seed} ...", map_size.0, map_size.1);
     let (map, build_s) = build_map(&wafers.on_map, &MapConfig::default())?;
-    let localizer = Localizer::new(&map, LocalizerConfig::default())?;
+    let localizer = Localizer::new(&map, edges.apply(LocalizerConfig::default()))?;
     let bar = progress::bar(n, "negatives");
     let t = Instant::now();
     let results: Vec<Result1> = (0..n)
@@ -172,7 +176,7 @@ pub fn run(root: &Path, seed: u64, n: u64, map_size: (u32, u32)) -> Result<()> {
                 None => Outcome::CorrectRejection,
             };
             bar.inc(1);
-            Ok(Result1 { kind, answer, outcome })
+            Ok(Result1 { index: i, kind, answer, outcome })
         })
         .collect::<Result<_>>()?;
     bar.finish_and_clear();
@@ -190,8 +194,10 @@ pub fn run(root: &Path, seed: u64, n: u64, map_size: (u32, u32)) -> Result<()> {
         total_fa += fa;
         table.push_str(&format!("| {} | {} | {} | {at_truth} | {amb} | {nf} |\n", kind.name(), of.len(), fa));
     }
+    let flags = edges.flags();
+    let settings = if flags.is_empty() { "default settings" } else { "the localizer's defaults but for the flags" };
     let body = format!(
-        "`cargo xtask eval --negatives {n}` (seed {seed}, {}×{} map built in {build_s:.0} s, default settings), {}:\n\n{table}\n\
+        "`cargo xtask eval --negatives {n}{flags}` (seed {seed}, {}×{} map built in {build_s:.0} s, {settings}), {}:\n\n{table}\n\
          False alarms in all: {} (target 0 in 10,000). {:.0} s for the {n} eye-points on 2 threads.\n",
         map_size.0,
         map_size.1,
@@ -203,7 +209,8 @@ pub fn run(root: &Path, seed: u64, n: u64, map_size: (u32, u32)) -> Result<()> {
     for r in results.iter().filter(|r| r.outcome == Outcome::FalseAlarm) {
         if let Some(f) = r.answer.found() {
             eprintln!(
-                "false alarm ({}): centre {:?}, {} inliers, log10 NFA {:.1}",
+                "false alarm (negative {}, {}): centre {:?}, {} inliers, log10 NFA {:.1}",
+                r.index,
                 r.kind.name(),
                 f.center,
                 f.inliers,
@@ -213,6 +220,8 @@ pub fn run(root: &Path, seed: u64, n: u64, map_size: (u32, u32)) -> Result<()> {
     }
     std::fs::create_dir_all(root.join("target/eval"))?;
     std::fs::write(root.join("target/eval/negatives.md"), &body)?;
-    report::replace_section(&root.join("docs/BENCHMARKS.md"), "negatives", &body)?;
+    if flags.is_empty() {
+        report::replace_section(&root.join("docs/BENCHMARKS.md"), "negatives", &body)?;
+    }
     Ok(())
 }

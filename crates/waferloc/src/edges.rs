@@ -12,6 +12,9 @@
 use waferloc_features::{accepted_bins_at, bin_position, EdgeRaster, EdgeSample, ORIENTATION_BINS};
 use waferloc_verify::Similarity;
 
+/// The distances, map px, by which [`EyeEdges::local_excess`] moves a pose.
+const LOCAL_SHIFTS_PX: [f64; 3] = [8.0, 16.0, 32.0];
+
 /// Wrong poses scored for the spread of chance agreement.
 pub(crate) const NULL_POSES: usize = 48;
 
@@ -35,7 +38,11 @@ const REFINE_MAX_TURN: f64 = 0.17;
 /// Fewer edges matched than this: no refinement.
 const REFINE_MIN_EDGES: usize = 24;
 /// One corner match counts as this many edge distances, per coordinate.
-const REFINE_ANCHOR_WEIGHT: f64 = 0.2;
+pub(crate) const REFINE_ANCHOR_WEIGHT: f64 = 0.2;
+/// … and this many in the second try, when the first disagrees with the corners
+/// (`LocalizerConfig::edge_disagreement_ratio`). On the quick gate 1 and 3 keep 5 and 7 of the
+/// 10 poses refused (position p95 0.215 and 0.222 px).
+pub(crate) const FIRM_ANCHOR_WEIGHT: f64 = 1.0;
 
 /// A pose refined on the edges ([`EyeEdges::refine`]).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -72,7 +79,8 @@ impl EyeEdges {
     /// `eye_to_map` refined on the edges: each edge sample laid on the map edge of its direction
     /// nearest to where the pose puts it (within [`REFINE_TOLERANCES_PX`], shrinking), the pose
     /// refitted on the distances across those edges together with the corner matches `anchors`
-    /// (eye px, map px), [`REFINE_ANCHOR_WEIGHT`] each. The edges are many and unbiased where
+    /// (eye px, map px), `anchor_weight` each ([`REFINE_ANCHOR_WEIGHT`] first, then
+    /// [`FIRM_ANCHOR_WEIGHT`] if that disagrees with them). The edges are many and unbiased where
     /// blur and line-width bias shift the corners along their bisectors; the corners hold what
     /// parallel edges leave free. `None` when too few edges are found.
     pub(crate) fn refine(
@@ -80,6 +88,7 @@ impl EyeEdges {
         raster: &EdgeRaster,
         eye_to_map: &Similarity,
         anchors: &[([f64; 2], [f64; 2])],
+        anchor_weight: f64,
     ) -> Option<Refined> {
         let (eye_pts, map_pts): (Vec<[f64; 2]>, Vec<[f64; 2]>) = anchors.iter().copied().unzip();
         let mut t = *eye_to_map;
@@ -100,9 +109,29 @@ impl EyeEdges {
                 return None;
             }
             used = src.len();
-            t = Similarity::fit_to_lines(&src, &on, &normals, (&eye_pts, &map_pts), REFINE_ANCHOR_WEIGHT)?;
+            t = Similarity::fit_to_lines(&src, &on, &normals, (&eye_pts, &map_pts), anchor_weight)?;
         }
         Some(Refined { transform: t, edges: used })
+    }
+
+    /// How far the agreement at `eye_to_map` stands out from that of the same pose moved a
+    /// little on the map, in their spreads: [`LOCAL_SHIFTS_PX`] along the map's axes and
+    /// diagonals. A layout that matches itself when moved along its lines or by its pitch (the
+    /// parallel lines of routing, an array) agrees alike at the shifted poses, however far above
+    /// the wrong poses elsewhere on the map it lies; a pose that is right stands out from its own
+    /// neighbours too.
+    pub(crate) fn local_excess(&self, raster: &EdgeRaster, eye_to_map: &Similarity) -> f64 {
+        let k = agreeing(&self.test, raster, eye_to_map, 0).unwrap_or(0) as f64;
+        let mut near = Vec::with_capacity(LOCAL_SHIFTS_PX.len() * 8);
+        for r in LOCAL_SHIFTS_PX {
+            for d in 0..8 {
+                let a = d as f64 * std::f64::consts::FRAC_PI_4;
+                let t = Similarity { tx: eye_to_map.tx + r * a.cos(), ty: eye_to_map.ty + r * a.sin(), ..*eye_to_map };
+                near.push(agreeing(&self.test, raster, &t, 0).unwrap_or(0) as f64);
+            }
+        }
+        let (mean, sd) = spread(&near);
+        (k - mean) / sd
     }
 
     /// True when there are too few samples to say anything.
@@ -280,7 +309,7 @@ mod tests {
         let truth = Similarity { a: 1.0, b: 0.0, tx: 100.0, ty: 140.0 };
         // Off by most of a pixel and half a per cent, as a pose from few corners may be.
         let rough = Similarity { a: 1.004, b: 0.003, tx: 100.6, ty: 139.5 };
-        let refined = eye.refine(&raster, &rough, &[]).unwrap();
+        let refined = eye.refine(&raster, &rough, &[], REFINE_ANCHOR_WEIGHT).unwrap();
         let t = refined.transform;
         assert!(refined.edges >= 60, "{refined:?}");
         assert!((t.a - 1.0).abs() < 5e-4 && t.b.abs() < 5e-4, "{t:?}");
@@ -289,10 +318,29 @@ mod tests {
         assert!((got[0] - want[0]).hypot(got[1] - want[1]) < 0.05, "{got:?} against {want:?}");
         // A pose far from any alignment finds too few edges to refine on, or stays far.
         let wrong = Similarity { tx: 300.0, ty: 20.0, ..truth };
-        if let Some(r) = eye.refine(&raster, &wrong, &[]) {
+        if let Some(r) = eye.refine(&raster, &wrong, &[], REFINE_ANCHOR_WEIGHT) {
             let c = r.transform.apply(centre);
             assert!((c[0] - want[0]).hypot(c[1] - want[1]) > 50.0);
         }
+    }
+
+    #[test]
+    fn a_right_pose_stands_out_from_its_neighbours_and_one_on_parallel_lines_does_not() {
+        let (raster, eye, _) = scene();
+        let truth = Similarity { a: 1.0, b: 0.0, tx: 100.0, ty: 140.0 };
+        let excess = eye.local_excess(&raster, &truth);
+        assert!(excess > 5.0, "{excess}");
+        // Horizontal lines 4 px wide every 8 px (routing): the pose moved along them, or across
+        // them by their pitch, lays the view's edges on edges as well.
+        let (w, h) = (512u32, 512u32);
+        let px = (0..w * h).map(|i| if (i / w) % 8 < 4 { 200.0 } else { 30.0 }).collect();
+        let map = GrayImage::new(w, h, px).unwrap();
+        let cfg = EdgeConfig::default();
+        let mut raster = EdgeRaster::new(w, h);
+        raster.add_tile([0.0, 0.0], &map, &cfg).unwrap();
+        let lines = EyeEdges::new(&edge_samples(&map.crop(100, 140, 128, 128), &cfg).unwrap());
+        let excess = lines.local_excess(&raster, &truth);
+        assert!(excess < 3.0, "{excess}");
     }
 
     #[test]

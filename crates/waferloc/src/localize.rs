@@ -12,7 +12,7 @@ use waferloc_verify::{
     MapPoints, Similarity, VerifyConfig,
 };
 
-use crate::edges::EyeEdges;
+use crate::edges::{EyeEdges, FIRM_ANCHOR_WEIGHT, REFINE_ANCHOR_WEIGHT};
 use crate::map::WaferMap;
 use crate::pool::{PoolEntry, PosePool};
 use crate::shifts::{frequent_displacements, recurring_shifts, PointGrid, REPEAT_PX};
@@ -75,8 +75,9 @@ pub struct LocalizerConfig {
     /// but not `max_false_alarm_log10`, is accepted when its corners and edges together do (the
     /// edges' chance, measured against wrong poses, is added to the corners'). Such poses rest on
     /// few corners; the edge refinement (`edge_refinement`) makes them as accurate as the rest
-    /// (`docs/BENCHMARKS.md`, "Poses refined on the edges"). Default −8; `None`: edges never
-    /// decide.
+    /// (`docs/BENCHMARKS.md`, "Poses refined on the edges"). The edges count only where they
+    /// agree better at the pose than at the same pose moved a few px, as a repeating layout's
+    /// do not. Default −8; `None`: edges never decide.
     #[serde(default = "default_edge_rescue_log10")]
     pub edge_rescue_log10: Option<f64>,
     /// The part of a pose's error that its inliers share and no number of them averages away,
@@ -103,7 +104,8 @@ pub struct LocalizerConfig {
     #[serde(default = "default_edge_refinement")]
     pub edge_refinement: bool,
     /// A pose whose refinement on the edges moves its corner matches this many times farther
-    /// (RMS) than the corners' own fit is no answer: corners and edges disagree, as where a
+    /// (RMS) than the corners' own fit, even when refined again with the corners held five
+    /// times as firmly, is no answer: corners and edges disagree, as where a
     /// periodic structure or a changed layer misleads one of them (`docs/BENCHMARKS.md`, "Poses
     /// refined on the edges"). Default 1.3.
     #[serde(default = "default_edge_disagreement_ratio")]
@@ -930,7 +932,14 @@ impl<'m> Localizer<'m> {
                     // grows, so a chance that cannot do it now never will.
                     .get_or_insert_with(|| {
                         let wanted = cfg.max_false_alarm_log10 - best_nfa;
-                        eye_edges.evidence_within(raster, &t, size, wanted).chance_log10
+                        let chance = eye_edges.evidence_within(raster, &t, size, wanted).chance_log10;
+                        // Edges that agree as well when the pose moves a little are the layout's
+                        // repetition, not evidence for this place.
+                        if chance <= wanted && eye_edges.local_excess(raster, &t) < RESCUE_MIN_LOCAL_EXCESS {
+                            0.0
+                        } else {
+                            chance
+                        }
                     });
                 best_nfa += e;
             }
@@ -965,10 +974,20 @@ impl<'m> Localizer<'m> {
         }
         let best = &mut scored[0];
         let refined = *best.refined.get_or_insert_with(|| {
-            edges
-                .filter(|_| cfg.edge_refinement)
-                .and_then(|(raster, e)| e.refine(raster, &best.hypothesis.transform, &best.matches))
-                .map(|r| r.transform)
+            let (raster, e) = edges.filter(|_| cfg.edge_refinement)?;
+            let t = best.hypothesis.transform;
+            let corner_rms = rms_to(&best.matches, &t);
+            let agrees = |r: &Similarity| rms_to(&best.matches, r) <= cfg.edge_disagreement_ratio * corner_rms;
+            let first = e.refine(raster, &t, &best.matches, REFINE_ANCHOR_WEIGHT)?.transform;
+            if agrees(&first) {
+                return Some(first);
+            }
+            // Edges pulled away from the corners (a blurred view's corners are biased, an array's
+            // edges lie everywhere): held more firmly by the corners, the refinement may agree.
+            match e.refine(raster, &t, &best.matches, FIRM_ANCHOR_WEIGHT) {
+                Some(r) if agrees(&r.transform) => Some(r.transform),
+                _ => Some(first),
+            }
         });
         // Corners and edges that disagree on the pose: one of them is biased or misled (a
         // periodic structure, a changed layer), and neither is to be trusted.
@@ -1029,6 +1048,14 @@ const INLIER_SHIFTS: usize = 6;
 /// … each verified only when this fraction of the inliers' map points recur under it.
 const LATTICE_FLOOR: f64 = 0.25;
 const LATTICE_SCREEN: f64 = 0.4;
+
+/// The edge rescue needs the pose's edge agreement to stand out by this many spreads from that
+/// of the same pose moved a few px ([`EyeEdges::local_excess`]): routing, whose parallel lines
+/// lay on any other routing's at a wrong place, agrees alike at the moved poses.
+/// `cargo xtask eval --negatives 10000` had 1 false alarm without it (an off-map routing view,
+/// local excess 1.1), 0 with it at 2 or 3; on seed 2 it costs 18 hits at 2 and 35 at 3
+/// (`docs/BENCHMARKS.md`, "Faint layers").
+const RESCUE_MIN_LOCAL_EXCESS: f64 = 2.0;
 
 /// Screened candidates with fewer hits than this fraction of the best one's are not verified.
 const SCREEN_FRACTION: f64 = 0.85;
