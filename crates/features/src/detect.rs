@@ -3,7 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::image::{box_mean, gaussian_kernel, separable_blur, GrayImage};
+use crate::image::{box_mean, flat_level, gaussian_kernel, separable_blur, GrayImage};
 use crate::FeatureError;
 
 /// A corner feature. Plain data.
@@ -164,12 +164,7 @@ fn fields(img: &GrayImage, cfg: &DetectorConfig) -> Fields {
     let sxy = separable_blur(&gx.iter().zip(&gy).map(|(a, b)| a * b).collect::<Vec<_>>(), w, h, &kernel);
     let trace: Vec<f32> = sxx.iter().zip(&syy).map(|(a, b)| a + b).collect();
     // The noise floor: a low percentile of the gradient energy is what flat areas show.
-    let floor = {
-        let mut sample: Vec<f32> = trace.iter().step_by(7).copied().collect();
-        let k = sample.len() / 5;
-        let v = if sample.is_empty() { 0.0 } else { *sample.select_nth_unstable_by(k, f32::total_cmp).1 };
-        cfg.noise_floor_factor * v + 1e-12
-    };
+    let floor = cfg.noise_floor_factor * flat_level(&trace) + 1e-12;
     let local = box_mean(&trace, w, h, cfg.normalization_radius_px as usize);
     let response = (0..w * h)
         .map(|i| {

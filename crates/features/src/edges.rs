@@ -20,7 +20,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::image::{gaussian_kernel, separable_blur, GrayImage};
+use crate::image::{flat_level, gaussian_kernel, separable_blur, GrayImage};
 use crate::FeatureError;
 
 /// Directions of the raster, over 180°.
@@ -168,21 +168,10 @@ impl Ridges {
         (cfg.relative_threshold * cfg.relative_threshold * p98).max(f32::MIN_POSITIVE)
     }
 
-    /// The squared gradient magnitude at its 20th percentile over all pixels (read on every
-    /// seventh): in a layout, mostly flat, the noise's.
-    fn noise2(&self) -> f32 {
-        let mut sample: Vec<f32> = self.m2.iter().step_by(7).copied().collect();
-        if sample.is_empty() {
-            return 0.0;
-        }
-        let k = sample.len() / 5;
-        *sample.select_nth_unstable_by(k, f32::total_cmp).1
-    }
-
     /// The squared magnitude an edge must reach, per [`LOCAL_BLOCK_PX`] block: what the
     /// eye-point's own threshold ([`Ridges::threshold2`]) would be in the lowest of the views
     /// [`LOCAL_WINDOW_BLOCKS`] blocks wide that hold the block, and at least [`LOCAL_FLOOR`]² of
-    /// the whole image's and [`NOISE_FLOOR`]² of its noise ([`Ridges::noise2`]). A map tile spans strong and faint layers; read
+    /// the whole image's and [`NOISE_FLOOR`]² of its noise ([`flat_level`] of the squared magnitudes). A map tile spans strong and faint layers; read
     /// with one threshold its faint ones lose every edge, where an eye-point that sees only
     /// them keeps theirs.
     fn local_threshold2(&self, cfg: &EdgeConfig) -> LocalThreshold {
@@ -193,7 +182,8 @@ impl Ridges {
         for (i, &m) in self.ridge2.iter().enumerate().filter(|(_, &m)| m > 0.0) {
             blocks[(i / w) / b * bw + (i % w) / b].push(m);
         }
-        let floor = (LOCAL_FLOOR * LOCAL_FLOOR * self.threshold2(cfg)).max(NOISE_FLOOR * NOISE_FLOOR * self.noise2());
+        let floor =
+            (LOCAL_FLOOR * LOCAL_FLOOR * self.threshold2(cfg)).max(NOISE_FLOOR * NOISE_FLOOR * flat_level(&self.m2));
         let mut t = vec![f32::INFINITY; bw * bh];
         let (ww, wh) = (LOCAL_WINDOW_BLOCKS.min(bw), LOCAL_WINDOW_BLOCKS.min(bh));
         let mut window = Vec::new();

@@ -137,6 +137,18 @@ pub(crate) fn separable_blur(src: &[f32], w: usize, h: usize, kernel: &[f32]) ->
     dst
 }
 
+/// What flat areas show of `values` (a gradient energy or magnitude per pixel): its 20th
+/// percentile, read on every seventh value; 0 for none. A layout is mostly flat, so this is
+/// the noise's level, for the corner detector's floor and the map's edge threshold alike.
+pub(crate) fn flat_level(values: &[f32]) -> f32 {
+    let mut sample: Vec<f32> = values.iter().step_by(7).copied().collect();
+    if sample.is_empty() {
+        return 0.0;
+    }
+    let k = sample.len() / 5;
+    *sample.select_nth_unstable_by(k, f32::total_cmp).1
+}
+
 /// Mean over a `(2r+1)²` box, clamped at the borders, via a summed-area table.
 pub(crate) fn box_mean(src: &[f32], w: usize, h: usize, r: usize) -> Vec<f32> {
     let mut sat = vec![0f64; (w + 1) * (h + 1)];

@@ -15,6 +15,14 @@ use waferloc_verify::Similarity;
 /// The distances, map px, by which [`EyeEdges::local_excess`] moves a pose.
 const LOCAL_SHIFTS_PX: [f64; 3] = [8.0, 16.0, 32.0];
 
+/// The edges are evidence for a pose only when its agreement stands out by this many spreads
+/// from that of the same pose moved by [`LOCAL_SHIFTS_PX`] ([`EyeEdges::local_excess`]):
+/// routing, whose parallel lines lay on any other routing's at a wrong place, agrees alike at the
+/// moved poses. `cargo xtask eval --negatives 10000` had 1 false alarm without it (an off-map
+/// routing view the edge rescue accepted, local excess 1.1), 0 with it at 2 or 3; on seed 2 it
+/// costs 18 hits at 2 and 35 at 3 (`docs/BENCHMARKS.md`, "Faint layers").
+const MIN_LOCAL_EXCESS: f64 = 2.0;
+
 /// Wrong poses scored for the spread of chance agreement.
 pub(crate) const NULL_POSES: usize = 48;
 
@@ -61,7 +69,8 @@ pub(crate) struct EdgeEvidence {
     /// Mean and standard deviation of the agreeing samples at the wrong poses.
     pub null_mean: f64,
     pub null_sd: f64,
-    /// log10 of the chance of this much agreement at a wrong pose (≤ 0).
+    /// log10 of the chance of this much agreement at a wrong pose (≤ 0; 0 where the pose does
+    /// not stand out from its own neighbours).
     pub chance_log10: f64,
 }
 
@@ -147,7 +156,9 @@ impl EyeEdges {
 
     /// The test of `eye_to_map` on a `map_size` map: its agreement against that of wrong poses;
     /// stopped as soon as its chance cannot come out at or below `wanted_log10` (∞: never): then `chance_log10` is a bound the chance is sure to exceed (> `wanted_log10`),
-    /// and the null's mean and spread are those of the wrong poses scored so far.
+    /// and the null's mean and spread are those of the wrong poses scored so far. A chance that
+    /// does come out so low counts only when the pose also stands out from itself moved a few
+    /// px ([`EyeEdges::local_excess`] at least [`MIN_LOCAL_EXCESS`]); else it is 1 (log10 0).
     ///
     /// The bound: every wrong pose's count is ≥ 0, so the null mean is at least the sum so far
     /// over [`NULL_POSES`], and the spread at least the square root of that mean; the excess in
@@ -183,14 +194,13 @@ impl EyeEdges {
             }
         }
         let (mean, sd) = spread(&null);
-        let z = (k as f64 - mean) / sd;
-        EdgeEvidence {
-            samples: self.test.len(),
-            agreeing: k,
-            null_mean: mean,
-            null_sd: sd,
-            chance_log10: gaussian_tail_log10(z),
+        let mut chance_log10 = gaussian_tail_log10((k as f64 - mean) / sd);
+        // Edges that agree as well when the pose moves a little are the layout's repetition, not
+        // evidence for this place.
+        if chance_log10 <= wanted_log10 && self.local_excess(raster, eye_to_map) < MIN_LOCAL_EXCESS {
+            chance_log10 = 0.0;
         }
+        EdgeEvidence { samples: self.test.len(), agreeing: k, null_mean: mean, null_sd: sd, chance_log10 }
     }
 }
 

@@ -932,14 +932,7 @@ impl<'m> Localizer<'m> {
                     // grows, so a chance that cannot do it now never will.
                     .get_or_insert_with(|| {
                         let wanted = cfg.max_false_alarm_log10 - best_nfa;
-                        let chance = eye_edges.evidence_within(raster, &t, size, wanted).chance_log10;
-                        // Edges that agree as well when the pose moves a little are the layout's
-                        // repetition, not evidence for this place.
-                        if chance <= wanted && eye_edges.local_excess(raster, &t) < RESCUE_MIN_LOCAL_EXCESS {
-                            0.0
-                        } else {
-                            chance
-                        }
+                        eye_edges.evidence_within(raster, &t, size, wanted).chance_log10
                     });
                 best_nfa += e;
             }
@@ -973,34 +966,30 @@ impl<'m> Localizer<'m> {
             return Localization::Ambiguous { candidates };
         }
         let best = &mut scored[0];
+        let corner_rms_px = rms_to(&best.matches, &best.hypothesis.transform);
+        let agrees = |r: &Similarity| rms_to(&best.matches, r) <= cfg.edge_disagreement_ratio * corner_rms_px;
         let refined = *best.refined.get_or_insert_with(|| {
             let (raster, e) = edges.filter(|_| cfg.edge_refinement)?;
-            let t = best.hypothesis.transform;
-            let corner_rms = rms_to(&best.matches, &t);
-            let agrees = |r: &Similarity| rms_to(&best.matches, r) <= cfg.edge_disagreement_ratio * corner_rms;
-            let first = e.refine(raster, &t, &best.matches, REFINE_ANCHOR_WEIGHT)?.transform;
+            let t = &best.hypothesis.transform;
+            let first = e.refine(raster, t, &best.matches, REFINE_ANCHOR_WEIGHT)?.transform;
             if agrees(&first) {
                 return Some(first);
             }
             // Edges pulled away from the corners (a blurred view's corners are biased, an array's
             // edges lie everywhere): held more firmly by the corners, the refinement may agree.
-            match e.refine(raster, &t, &best.matches, FIRM_ANCHOR_WEIGHT) {
+            match e.refine(raster, t, &best.matches, FIRM_ANCHOR_WEIGHT) {
                 Some(r) if agrees(&r.transform) => Some(r.transform),
                 _ => Some(first),
             }
         });
         // Corners and edges that disagree on the pose: one of them is biased or misled (a
         // periodic structure, a changed layer), and neither is to be trusted.
-        if let Some(r) = refined {
-            let (corner_rms_px, refined_rms_px) =
-                (rms_to(&best.matches, &best.hypothesis.transform), rms_to(&best.matches, &r));
-            if refined_rms_px > cfg.edge_disagreement_ratio * corner_rms_px {
-                return Localization::NotFound(NotFoundReason::EdgesDisagree {
-                    corner_rms_px,
-                    refined_rms_px,
-                    transform: best.hypothesis.transform.to_array(),
-                });
-            }
+        if let Some(r) = refined.filter(|r| !agrees(r)) {
+            return Localization::NotFound(NotFoundReason::EdgesDisagree {
+                corner_rms_px,
+                refined_rms_px: rms_to(&best.matches, &r),
+                transform: best.hypothesis.transform.to_array(),
+            });
         }
         found(best, best_nfa, eye.field(), &cfg.shared_error, refined)
     }
@@ -1048,14 +1037,6 @@ const INLIER_SHIFTS: usize = 6;
 /// … each verified only when this fraction of the inliers' map points recur under it.
 const LATTICE_FLOOR: f64 = 0.25;
 const LATTICE_SCREEN: f64 = 0.4;
-
-/// The edge rescue needs the pose's edge agreement to stand out by this many spreads from that
-/// of the same pose moved a few px ([`EyeEdges::local_excess`]): routing, whose parallel lines
-/// lay on any other routing's at a wrong place, agrees alike at the moved poses.
-/// `cargo xtask eval --negatives 10000` had 1 false alarm without it (an off-map routing view,
-/// local excess 1.1), 0 with it at 2 or 3; on seed 2 it costs 18 hits at 2 and 35 at 3
-/// (`docs/BENCHMARKS.md`, "Faint layers").
-const RESCUE_MIN_LOCAL_EXCESS: f64 = 2.0;
 
 /// Screened candidates with fewer hits than this fraction of the best one's are not verified.
 const SCREEN_FRACTION: f64 = 0.85;
