@@ -2,7 +2,9 @@
 //! and a test that controls false alarms (BRIEF §2.5; the paper's §2).
 //!
 //! Input: the eye-point's feature points ([`EyeFeatures`], held in a Delaunay triangulation whose
-//! Voronoi cells answer nearest-neighbour queries in O(log n)), the map points near a candidate
+//! Voronoi cells answer nearest-neighbour queries in O(log n), and in a grid of the features
+//! within 5 px of each 4-px cell, which answers matching's own queries — no neighbour beyond that
+//! reach can match — in O(1)), the map points near a candidate
 //! location, and an approximate eye → map similarity (from one basis correspondence). Output: a
 //! [`Hypothesis`] with the refitted similarity, its inliers, its RMS residual and the log10 of its
 //! expected number of false alarms — or nothing. The refit also finds how far the eye-point's
@@ -23,11 +25,13 @@
 //! Invariants: takes points and similarities, never hash entries; deterministic for a given seed;
 //! no I/O.
 
+mod reach;
 mod screen;
 mod similarity;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use reach::ReachGrid;
 use serde::{Deserialize, Serialize};
 use spade::{DelaunayTriangulation, HasPosition, HierarchyHintGenerator, Point2, Triangulation};
 
@@ -62,13 +66,13 @@ pub struct EyeFeatures {
     /// Unit vectors of `directions`, zero where a point has none (or all zero without directions).
     units: Vec<[f64; 2]>,
     tri: DelaunayTriangulation<Vertex, (), (), (), HierarchyHintGenerator<f64>>,
-    /// The pixels within [`NEAR_PX`] of a feature: a projected map point elsewhere has no
-    /// feature to match at any tolerance up to that, so matching skips its look-up.
-    near: Coverage,
+    /// The features within [`NEAR_PX`] of each 4-px cell: matching, which wants no neighbour
+    /// farther than that, looks its neighbours up there instead of in the triangulation.
+    reach: ReachGrid,
     field: (u32, u32),
 }
 
-/// The reach of [`EyeFeatures`]'s bitmap of pixels near a feature, eye px: the widest matching
+/// The reach of [`EyeFeatures`]'s grid of features near each cell, eye px: the widest matching
 /// tolerance (the search tolerance, 3 px by default) plus a corner's shift along its bisector.
 const NEAR_PX: f64 = 5.0;
 
@@ -82,8 +86,8 @@ impl EyeFeatures {
             points.iter().enumerate().map(|(i, p)| Vertex { p: Point2::new(p[0], p[1]), id: i as u32 }).collect();
         let tri = DelaunayTriangulation::bulk_load(verts).map_err(|_| VerifyError::BadPoint)?;
         let units = vec![[0.0; 2]; points.len()];
-        let near = Coverage::of_points(&points, field, NEAR_PX);
-        Ok(Self { points, directions: Vec::new(), units, tri, near, field })
+        let reach = ReachGrid::new(&points, field, NEAR_PX);
+        Ok(Self { points, directions: Vec::new(), units, tri, reach, field })
     }
 
     /// Adds each point's direction (radians; NaN where unknown), such as a corner's bisector:
@@ -323,13 +327,12 @@ fn correspond(
     shift: f64,
 ) -> Vec<(u32, u32, f64)> {
     let mut best: Vec<Option<(u32, f64)>> = vec![None; eye.points.len()];
-    // A point farther than `tol + |shift|` from every feature cannot match: skip its look-up.
+    // A feature farther than `tol + |shift|` cannot match: within that reach, the grid's cell
+    // knows every candidate (the same nearest feature as the triangulation's, when it can match).
     let gated = tol + shift.abs() <= NEAR_PX;
     for &(mi, q) in projected {
-        if gated && !eye.near.covers(q) {
-            continue;
-        }
-        if let Some((ei, _)) = eye.nearest(q) {
+        let nearest = if gated { eye.reach.nearest(&eye.points, q) } else { eye.nearest(q) };
+        if let Some((ei, _)) = nearest {
             let d = eye.residual(ei, q, shift);
             if d <= tol && best[ei].is_none_or(|(_, bd)| d < bd) && gate.agrees(eye, ei, mi) {
                 best[ei] = Some((mi, d));
@@ -550,9 +553,10 @@ mod tests {
     }
 
     #[test]
-    fn matching_skips_the_look_up_only_where_no_feature_is_within_reach() {
-        // Matches with the bitmap gate equal those of brute-force nearest neighbours, at the
-        // tolerances verification uses and with corners shifted along their bisectors.
+    fn matching_through_the_reach_grid_finds_what_brute_force_finds() {
+        // Matches looked up in the grid (within reach) or the triangulation (beyond it) equal
+        // those of brute-force nearest neighbours, at the tolerances verification uses and with
+        // corners shifted along their bisectors.
         let pts = lcg_points(150, 5, 256.0);
         let mut rng = ChaCha8Rng::seed_from_u64(6);
         let dirs: Vec<f64> = (0..pts.len()).map(|_| rng.random_range(-3.1..3.1)).collect();

@@ -36,7 +36,7 @@ impl Coverage {
     }
 
     /// [`Coverage::new`] for bare points of a `field` = `(w, h)` image.
-    pub(crate) fn of_points(points: &[[f64; 2]], field: (u32, u32), tolerance_px: f64) -> Self {
+    fn of_points(points: &[[f64; 2]], field: (u32, u32), tolerance_px: f64) -> Self {
         let (width, height) = (field.0 as usize, field.1 as usize);
         let words_per_row = width.div_ceil(64);
         let mut bits = vec![0u64; words_per_row * height];

@@ -1,0 +1,132 @@
+//! The features within reach of each small cell of the field: matching's nearest-neighbour
+//! look-up, where only neighbours within a few px can match.
+
+/// Side of a cell, eye px. A cell's list holds the features whose reach disc touches it: about
+/// 0.4 of them at the detector's density (130 corners in 256²) and a reach of 5 px.
+const CELL_PX: f64 = 4.0;
+
+/// For each `CELL_PX` cell of the field, the features within `reach` of some point of it, in a
+/// compressed row layout (`starts[c]..starts[c + 1]` indexes `ids`).
+///
+/// Invariant: every feature within `reach` of a point `q` of the field lies in the list of `q`'s
+/// cell. So the nearest of that list is the nearest of all features whenever the latter lies
+/// within `reach` — the only neighbours matching asks for — and one cell's list, not a walk
+/// through the Delaunay triangulation, answers the look-up.
+pub(crate) struct ReachGrid {
+    reach: f64,
+    field: (f64, f64),
+    cols: usize,
+    rows: usize,
+    starts: Vec<u32>,
+    ids: Vec<u32>,
+}
+
+impl ReachGrid {
+    /// The grid over a `field` = `(w, h)` image of `points` (eye px), for neighbours within
+    /// `reach` px.
+    ///
+    /// # Runtime
+    /// O(cells + n·(reach / cell + 2)²) for n points.
+    pub(crate) fn new(points: &[[f64; 2]], field: (u32, u32), reach: f64) -> Self {
+        let cols = (field.0 as f64 / CELL_PX).ceil().max(1.0) as usize;
+        let rows = (field.1 as f64 / CELL_PX).ceil().max(1.0) as usize;
+        // The cells a point's reach disc touches: those of its bounding box (a superset, which
+        // keeps the invariant).
+        let span = |p: [f64; 2]| {
+            let lo = |v: f64, n: usize| (((v - reach) / CELL_PX).floor().max(0.0) as usize).min(n);
+            let hi = |v: f64, n: usize| (((v + reach) / CELL_PX).floor() + 1.0).clamp(0.0, n as f64) as usize;
+            (lo(p[0], cols)..hi(p[0], cols), lo(p[1], rows)..hi(p[1], rows))
+        };
+        let mut starts = vec![0u32; cols * rows + 1];
+        for &p in points.iter().filter(|p| p[0].is_finite() && p[1].is_finite()) {
+            let (xs, ys) = span(p);
+            for y in ys {
+                for x in xs.clone() {
+                    starts[y * cols + x + 1] += 1;
+                }
+            }
+        }
+        for c in 1..starts.len() {
+            starts[c] += starts[c - 1];
+        }
+        let mut next = starts.clone();
+        let mut ids = vec![0u32; starts[cols * rows] as usize];
+        for (i, &p) in points.iter().enumerate().filter(|(_, p)| p[0].is_finite() && p[1].is_finite()) {
+            let (xs, ys) = span(p);
+            for y in ys {
+                for x in xs.clone() {
+                    let slot = &mut next[y * cols + x];
+                    ids[*slot as usize] = i as u32;
+                    *slot += 1;
+                }
+            }
+        }
+        Self { reach, field: (field.0 as f64, field.1 as f64), cols, rows, starts, ids }
+    }
+
+    /// The nearest of `points` (those the grid was built from) to `q` and its distance, when it
+    /// lies within the grid's reach and `q` inside the field; `None` otherwise.
+    pub(crate) fn nearest(&self, points: &[[f64; 2]], q: [f64; 2]) -> Option<(usize, f64)> {
+        if !(q[0] >= 0.0 && q[1] >= 0.0 && q[0] < self.field.0 && q[1] < self.field.1) {
+            return None;
+        }
+        let (cx, cy) = (((q[0] / CELL_PX) as usize).min(self.cols - 1), ((q[1] / CELL_PX) as usize).min(self.rows - 1));
+        let c = cy * self.cols + cx;
+        let mut best: Option<(usize, f64)> = None;
+        for &i in &self.ids[self.starts[c] as usize..self.starts[c + 1] as usize] {
+            let p = points[i as usize];
+            let d2 = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2);
+            if best.is_none_or(|(_, b)| d2 < b) {
+                best = Some((i as usize, d2));
+            }
+        }
+        best.map(|(i, d2)| (i, d2.sqrt())).filter(|&(_, d)| d <= self.reach)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::brute_force_nearest;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn finds_the_nearest_feature_whenever_it_lies_within_reach() {
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        for (n, field) in [(1usize, (64u32, 48u32)), (40, (256, 256)), (150, (256, 256)), (600, (250, 130))] {
+            let pts: Vec<[f64; 2]> = (0..n)
+                .map(|_| [rng.random_range(0.0..field.0 as f64), rng.random_range(0.0..field.1 as f64)])
+                .collect();
+            for reach in [1.0, 3.0, 5.0, 9.5] {
+                let grid = ReachGrid::new(&pts, field, reach);
+                for k in 0..5_000 {
+                    // Queries over the field and a little beyond it, some on cell boundaries.
+                    let mut q =
+                        [rng.random_range(-3.0..field.0 as f64 + 3.0), rng.random_range(-3.0..field.1 as f64 + 3.0)];
+                    if k % 7 == 0 {
+                        q = [(q[0] / CELL_PX).round() * CELL_PX, (q[1] / CELL_PX).round() * CELL_PX];
+                    }
+                    let inside = q[0] >= 0.0 && q[1] >= 0.0 && q[0] < field.0 as f64 && q[1] < field.1 as f64;
+                    let truth = brute_force_nearest(&pts, q).filter(|&(_, d)| d <= reach && inside);
+                    let got = grid.nearest(&pts, q);
+                    match (truth, got) {
+                        (None, None) => {}
+                        (Some((a, da)), Some((b, db))) => {
+                            assert!(a == b && (da - db).abs() < 1e-12, "n={n} reach={reach} q={q:?}: {a} {b}")
+                        }
+                        _ => panic!("n={n} reach={reach} q={q:?}: truth {truth:?}, grid {got:?}"),
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn points_that_are_not_finite_are_left_out() {
+        let pts = [[f64::NAN, 3.0], [10.0, 10.0], [f64::INFINITY, 1.0]];
+        let grid = ReachGrid::new(&pts, (32, 32), 5.0);
+        assert_eq!(grid.nearest(&pts, [11.0, 10.0]).map(|(i, _)| i), Some(1));
+        assert_eq!(grid.nearest(&pts, [30.0, 30.0]), None);
+    }
+}
