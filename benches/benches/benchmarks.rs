@@ -137,7 +137,8 @@ mod nearest {
 
     /// Verification's correspondence step: the nearest of n eye features for each of m projected
     /// map features, m = n from 50 to 2,000 — through the Delaunay triangulation (built once per
-    /// eye-point, benched apart) against the O(mn) scan.
+    /// eye-point, benched apart), through the grid of features within reach that matching uses,
+    /// and the O(mn) scan.
     pub fn bench(c: &mut Criterion) {
         let mut group = c.benchmark_group("nearest");
         group.sample_size(10);
@@ -150,6 +151,11 @@ mod nearest {
             });
             group.bench_with_input(BenchmarkId::new("delaunay_m_queries", n), &queries, |b, qs| {
                 b.iter(|| qs.iter().map(|q| tri.nearest(*q).map_or(0, |(i, _)| i)).sum::<usize>())
+            });
+            // What matching itself asks: the nearest within 5 px, from the grid of each cell's
+            // features (queries farther from every feature get no answer).
+            group.bench_with_input(BenchmarkId::new("reach_grid_m_queries", n), &queries, |b, qs| {
+                b.iter(|| qs.iter().map(|q| tri.nearest_within_reach(*q).map_or(0, |(i, _)| i)).sum::<usize>())
             });
             group.bench_with_input(BenchmarkId::new("brute_force_m_queries", n), &queries, |b, qs| {
                 b.iter(|| qs.iter().map(|q| brute_force_nearest(&eye, *q).map_or(0, |(i, _)| i)).sum::<usize>())

@@ -6,7 +6,10 @@ use serde::{Deserialize, Serialize};
 use waferloc_features::Corner;
 use waferloc_quadtree::{Region, ZGrid};
 
-use crate::key::{corner_class, orientation_key, voting_sigma, wrap_quarter, BasisFrame, Binning, KeySpace};
+use crate::key::{
+    basis_class, corner_class, orientation_key, voting_sigma, wrap_quarter, BasisFrame, Binning, KeySpace,
+    BASIS_CLASSES,
+};
 use crate::packed::{BinsView, PackedBins, PlainBins};
 use crate::HashError;
 
@@ -208,9 +211,12 @@ pub struct Basis {
 
 /// The geometric-hash index of a map.
 ///
-/// Bases are numbered in the Z order of their midpoints, and each bin's entries (basis ids) are
-/// sorted, so that the entries of any map region form a few contiguous runs in every bin: the
-/// linear quadtree of the paper's §3.1, at no cost in memory.
+/// Bases are numbered by their class ([`basis_class`]: which way each of their two corners opens)
+/// and within a class in the Z order of their midpoints, and each bin's entries (basis ids) are
+/// sorted. So a vote reads, in every bin, only the run of the eye-point basis's own class — a
+/// sixteenth of the entries, at no cost in memory and no loss of true bases, whose L-corners keep
+/// their class — and the entries of any map region form a few contiguous runs within it: the
+/// linear quadtree of the paper's §3.1.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct HashIndex {
     config: IndexConfig,
@@ -226,6 +232,10 @@ pub struct HashIndex {
     bases: Vec<Basis>,
     #[serde(with = "crate::raw")]
     basis_zkey: Vec<u32>,
+    /// Where each basis class's ids start, and (last) the number of bases:
+    /// [`BASIS_CLASSES`] + 1 ascending entries.
+    #[serde(with = "crate::raw")]
+    class_starts: Vec<u32>,
     /// The bins: entry counts, Rice parameters, block heads ([`crate::packed`]).
     bins: PackedBins,
     /// The bins' code. Not serialized: map files store it apart, read into memory or mapped
@@ -398,9 +408,9 @@ impl HashIndex {
         let buckets = Buckets::new(&points, config.basis_max_px);
         let (lo2, hi2) = (config.basis_min_px.powi(2), config.basis_max_px.powi(2));
         let excl = config.axis_exclusion_deg.to_radians();
-        // The bases, numbered in Z order of their midpoints.
+        // The bases, numbered by class and then in Z order of their midpoints.
         let in_bases: Vec<bool> = features.iter().map(|c| config.basis_corner(c, 0.0)).collect();
-        let mut bases: Vec<(u32, Basis)> = Vec::new();
+        let mut bases: Vec<(usize, u32, Basis)> = Vec::new();
         for (i, p) in points.iter().enumerate() {
             if !in_bases[i] {
                 continue;
@@ -419,15 +429,23 @@ impl HashIndex {
                 if phi.abs() < excl || phi.abs() > FAR_FROM_AXES {
                     return;
                 }
-                bases.push((grid.key(f.midpoint()), Basis { p1: i as u32, p2: j }));
+                let class = basis_class(bisectors[i] as f64, bisectors[j as usize] as f64, f.angle, phi);
+                bases.push((class, grid.key(f.midpoint()), Basis { p1: i as u32, p2: j }));
             });
         }
-        bases.sort_unstable_by_key(|b| (b.0, b.1.p1, b.1.p2));
+        bases.sort_unstable_by_key(|b| (b.0, b.1, b.2.p1, b.2.p2));
         if bases.len() >= u32::MAX as usize {
             return Err(HashError::TooManyFeatures(features.len()));
         }
-        let basis_zkey: Vec<u32> = bases.iter().map(|b| b.0).collect();
-        let bases: Vec<Basis> = bases.into_iter().map(|b| b.1).collect();
+        let mut class_starts = vec![0u32; BASIS_CLASSES + 1];
+        for b in &bases {
+            class_starts[b.0 + 1] += 1;
+        }
+        for c in 0..BASIS_CLASSES {
+            class_starts[c + 1] += class_starts[c];
+        }
+        let basis_zkey: Vec<u32> = bases.iter().map(|b| b.1).collect();
+        let bases: Vec<Basis> = bases.into_iter().map(|b| b.2).collect();
         // Two passes: count per bin, then fill in basis order (so each bin is sorted by id).
         let mut bin_start = vec![0u32; keys.len() + 1];
         let visit = |f: &mut dyn FnMut(u32, u32)| {
@@ -471,7 +489,20 @@ impl HashIndex {
         let (bins, codes) = PackedBins::pack(&bin_start, &entries)?;
         let plain = PlainBins::new_if_small(bin_start, entries);
         let codes = Codes::Owned(codes);
-        Ok(Self { config, keys, grid, points, orientations, bisectors, bases, basis_zkey, bins, codes, plain })
+        Ok(Self {
+            config,
+            keys,
+            grid,
+            points,
+            orientations,
+            bisectors,
+            bases,
+            basis_zkey,
+            class_starts,
+            bins,
+            codes,
+            plain,
+        })
     }
 
     /// Checks the invariants that voting relies on (for an index read from a file): every offset
@@ -493,7 +524,15 @@ impl HashIndex {
         if self.orientations.len() != n || self.bisectors.len() != n {
             return Err("per-feature arrays differ in length".into());
         }
-        if self.basis_zkey.len() != self.bases.len() || !ascending(&self.basis_zkey) {
+        let classes = &self.class_starts;
+        if classes.len() != BASIS_CLASSES + 1
+            || classes[0] != 0
+            || !ascending(classes)
+            || classes[BASIS_CLASSES] as usize != self.bases.len()
+        {
+            return Err("basis classes missing or out of order".into());
+        }
+        if self.basis_zkey.len() != self.bases.len() || !self.classes().all(|c| ascending(&self.basis_zkey[c])) {
             return Err("basis keys missing or out of order".into());
         }
         let top_point = self.bases.iter().fold(0u32, |m, b| m.max(b.p1).max(b.p2));
@@ -579,9 +618,20 @@ impl HashIndex {
     }
 
     /// The basis-id runs of the bases whose midpoints lie in `region` (map px), as half-open
-    /// ranges: the quadtree's answer, computed once per query.
+    /// ascending ranges, none across two classes: the quadtree's answer, computed once per query.
     pub fn region_filter(&self, region: &Region) -> Vec<std::ops::Range<u32>> {
-        self.grid.ranges(region).index_ranges(&self.basis_zkey).map(|r| r.start as u32..r.end as u32).collect()
+        let cells = self.grid.ranges(region);
+        self.classes()
+            .flat_map(|c| {
+                let start = c.start;
+                cells.index_ranges(&self.basis_zkey[c]).map(move |r| (start + r.start) as u32..(start + r.end) as u32)
+            })
+            .collect()
+    }
+
+    /// Each basis class's ids, as index ranges into the bases.
+    fn classes(&self) -> impl Iterator<Item = std::ops::Range<usize>> + '_ {
+        self.class_starts.windows(2).map(|w| w[0] as usize..w[1] as usize)
     }
 
     /// Votes with one eye-point basis `(e1, e2)` (indices into `eye`, eye px) for the stored
@@ -607,6 +657,22 @@ impl HashIndex {
         let dphi = cfg.orientation_tolerance_deg.to_radians();
         let reach = self.config.neighbourhood * frame.length;
         let mid = frame.midpoint();
+        // Only the bases of this basis's class can be its counterpart: in each bin, their run.
+        let class = basis_class(c1.bisector as f64, c2.bisector as f64, frame.angle, phi);
+        let Some(ids) = self.class_starts.get(class..=class + 1).map(|w| w[0]..w[1]) else { return };
+        let whole_class = [ids.clone()];
+        let within_filter: Vec<std::ops::Range<u32>>;
+        let filter: &[std::ops::Range<u32>] = match filter {
+            None => &whole_class,
+            Some(f) => {
+                within_filter =
+                    f.iter().map(|r| r.start.max(ids.start)..r.end.min(ids.end)).filter(|r| !r.is_empty()).collect();
+                &within_filter
+            }
+        };
+        if filter.is_empty() {
+            return;
+        }
         let bins = self.view();
         let mut tally = TALLY.with(|t| t.take());
         tally.prepare(self.bases.len());
@@ -630,7 +696,7 @@ impl HashIndex {
             let class = corner_class(q.bisector as f64, frame.angle, phi);
             stats.bins += self.keys.for_each_bin_near(w, r, phi, dphi, |bin| {
                 let bin = self.keys.with_class(bin, class);
-                bins.read(bin as usize, filter, &mut scratch, |run| {
+                bins.read(bin as usize, Some(filter), &mut scratch, |run| {
                     stats.entries += run.len() as u64;
                     tally.count(run, voters);
                 });

@@ -115,6 +115,18 @@ pub fn corner_class(bisector: f64, angle: f64, phi: f64) -> u32 {
     (((bisector - angle - phi).rem_euclid(std::f64::consts::TAU) / q).floor() as u32).min(3)
 }
 
+/// Classes of a basis by its two corners' direction classes ([`corner_class`], five each).
+pub const BASIS_CLASSES: usize = 25;
+
+/// The class of a basis from `p1` to `p2` (direction `angle`, orientation key `phi`) whose
+/// corners' bisectors are `bisector1` and `bisector2`: which quadrant each corner opens into,
+/// counted as [`corner_class`] counts a neighbour's. Invariant under similarities and polarity;
+/// for the index's bases, both L-corners, each bisector lies 45° from its quadrant's edges, so a
+/// basis's class survives blur, noise and a few degrees' error in the grid's orientation.
+pub fn basis_class(bisector1: f64, bisector2: f64, angle: f64, phi: f64) -> usize {
+    (corner_class(bisector1, angle, phi) * 5 + corner_class(bisector2, angle, phi)) as usize
+}
+
 /// `ρ(s)` of the equal-area remap.
 pub fn rho(s: f64) -> f64 {
     0.5 * (s * s / E2).ln_1p()
@@ -340,6 +352,39 @@ mod tests {
                         || near_edge((w[0] - 0.5 + 1.0) / 2.0 * 16.0) || near_edge((w[1] + 1.0) / 2.0 * 64.0));
                 }
             }
+        }
+
+        /// A basis between two L-corners keeps its class under any similarity, whatever blur and
+        /// noise do to the corners' bisectors (up to 30°) and to the measured grid orientation
+        /// (up to the vote's 4°), as long as the basis is as far from a diagonal as eye bases are.
+        #[test]
+        fn an_l_corner_basis_keeps_its_class(
+            p1 in (0.0..500.0f64, 0.0..500.0f64), len in 20.0..80.0f64, grid in 0.0..std::f64::consts::FRAC_PI_2,
+            phi_deg in prop_oneof![-36.0..-2.0f64, 2.0..36.0f64], quadrants in (0u32..4, 0u32..4),
+            bisector_errors in (-0.52..0.52f64, -0.52..0.52f64), orientation_errors in (-0.07..0.07f64, -0.07..0.07f64),
+            angle in 0.0..std::f64::consts::TAU, scale in 0.5..2.0f64, tx in -1e3..1e3f64, ty in -1e3..1e3f64,
+        ) {
+            use std::f64::consts::{FRAC_PI_2, FRAC_PI_4};
+            // The basis runs at φ from the grid axis it is nearest.
+            let dir = grid - phi_deg.to_radians();
+            let p1 = [p1.0, p1.1];
+            let p2 = [p1[0] + len * dir.cos(), p1[1] + len * dir.sin()];
+            let bisector = |k: u32| grid + FRAC_PI_4 + k as f64 * FRAC_PI_2;
+            let (b1, b2) = (bisector(quadrants.0), bisector(quadrants.1));
+            let f = BasisFrame::new(p1, p2).unwrap();
+            let class = basis_class(b1, b2, f.angle, orientation_key(grid, grid, f.angle));
+            prop_assert_eq!(class, (quadrants.0 * 5 + quadrants.1) as usize);
+            // The same basis seen through a similarity, its corners measured with errors.
+            let t = [scale * angle.cos(), scale * angle.sin(), tx, ty];
+            let g = BasisFrame::new(apply(t, p1), apply(t, p2)).unwrap();
+            let (o1, o2) = (grid + angle + orientation_errors.0, grid + angle + orientation_errors.1);
+            let seen = basis_class(
+                b1 + angle + bisector_errors.0,
+                b2 + angle + bisector_errors.1,
+                g.angle,
+                orientation_key(o1, o2, g.angle),
+            );
+            prop_assert_eq!(seen, class);
         }
 
         /// The bins visited for a voting region include the bin of every point inside it.

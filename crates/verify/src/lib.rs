@@ -122,6 +122,24 @@ impl EyeFeatures {
         Some((d.id as usize, (dx * dx + dy * dy).sqrt()))
     }
 
+    /// The nearest feature to `q` and its distance, when it lies within 5 px (the reach of
+    /// matching: the widest tolerance plus a corner's shift) and `q` inside the field; `None`
+    /// otherwise. The same answer as [`EyeFeatures::nearest`] whenever that lies within reach,
+    /// from the features listed for `q`'s 4-px cell.
+    ///
+    /// # Runtime
+    /// O(1): about 0.4 features per cell at 130 corners in 256².
+    ///
+    /// ```
+    /// use waferloc_verify::EyeFeatures;
+    /// let eye = EyeFeatures::new(vec![[10.0, 10.0], [40.0, 20.0]], (64, 64)).unwrap();
+    /// assert_eq!(eye.nearest_within_reach([12.0, 11.0]).map(|(i, _)| i), Some(0));
+    /// assert_eq!(eye.nearest_within_reach([25.0, 15.0]), None); // 15 px from either
+    /// ```
+    pub fn nearest_within_reach(&self, q: [f64; 2]) -> Option<(usize, f64)> {
+        self.reach.nearest(&self.points, q)
+    }
+
     /// Distance, eye px, from feature `i` to `q` + `shift` along the feature's direction: how far
     /// the feature lies from where a pose that puts a map point at `q` (eye px) expects it.
     fn residual(&self, i: usize, q: [f64; 2], shift: f64) -> f64 {
@@ -331,7 +349,7 @@ fn correspond(
     // knows every candidate (the same nearest feature as the triangulation's, when it can match).
     let gated = tol + shift.abs() <= NEAR_PX;
     for &(mi, q) in projected {
-        let nearest = if gated { eye.reach.nearest(&eye.points, q) } else { eye.nearest(q) };
+        let nearest = if gated { eye.nearest_within_reach(q) } else { eye.nearest(q) };
         if let Some((ei, _)) = nearest {
             let d = eye.residual(ei, q, shift);
             if d <= tol && best[ei].is_none_or(|(_, bd)| d < bd) && gate.agrees(eye, ei, mi) {

@@ -27,7 +27,7 @@ use crate::map::WaferMap;
 /// The first eight bytes of every map file.
 pub const MAGIC: [u8; 8] = *b"WFLOCMAP";
 /// The format version this build reads and writes.
-pub const FORMAT_VERSION: u32 = 7;
+pub const FORMAT_VERSION: u32 = 8;
 const HEADER: usize = 8 + 4 + 8 + 4;
 
 /// What can go wrong reading or writing a map file. Every variant names the file.
