@@ -214,9 +214,10 @@ pub struct Basis {
 /// Bases are numbered by their class ([`basis_class`]: which way each of their two corners opens)
 /// and within a class in the Z order of their midpoints, and each bin's entries (basis ids) are
 /// sorted. So a vote reads, in every bin, only the run of the eye-point basis's own class — a
-/// sixteenth of the entries, at no cost in memory and no loss of true bases, whose L-corners keep
-/// their class — and the entries of any map region form a few contiguous runs within it: the
-/// linear quadtree of the paper's §3.1.
+/// ninth of the entries on the standard map, whose 16 classes in use are unevenly filled, at no
+/// cost in memory and no loss of true bases, whose L-corners keep their class — and the entries
+/// of any map region form a few contiguous runs within it: the linear quadtree of the paper's
+/// §3.1.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct HashIndex {
     config: IndexConfig,
@@ -822,6 +823,99 @@ impl MemoryAccount {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// L-corners of a layout turned by `grid` rad: scattered over 600 × 600 px (900 of them are
+    /// about an eye-point's density), each opening into one of the four quadrants, edges along
+    /// the grid.
+    fn l_corners(grid: f32, n: usize, mut state: u64) -> Vec<Corner> {
+        let mut next = move || {
+            state = state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+            (state >> 33) as f32 / (1u64 << 31) as f32
+        };
+        let wrap = |a: f32| (a + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU) - std::f32::consts::PI;
+        (0..n)
+            .map(|_| {
+                let (x, y, k) = (600.0 * next(), 600.0 * next(), (4.0 * next()) as u32);
+                let bisector = wrap(grid + std::f32::consts::FRAC_PI_4 + k as f32 * std::f32::consts::FRAC_PI_2);
+                Corner { x, y, strength: 0.5, orientation: grid, bisector }
+            })
+            .collect()
+    }
+
+    /// The corners seen through a similarity of `angle` rad and `scale`.
+    fn seen(map: &[Corner], angle: f32, scale: f32) -> Vec<Corner> {
+        let (c, s) = (scale * angle.cos(), scale * angle.sin());
+        let wrap = |a: f32, period: f32| (a + period / 2.0).rem_euclid(period) - period / 2.0;
+        map.iter()
+            .map(|m| Corner {
+                x: c * m.x - s * m.y + 40.0,
+                y: s * m.x + c * m.y - 25.0,
+                strength: m.strength,
+                orientation: wrap(m.orientation + angle, std::f32::consts::FRAC_PI_2),
+                bisector: wrap(m.bisector + angle, std::f32::consts::TAU),
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_vote_of_its_own_class_finds_the_true_basis_first_and_a_region_keeps_only_its_bases() {
+        let map = l_corners(0.3, 900, 11);
+        let index = HashIndex::build(&map, 600.0, 600.0, IndexConfig::default()).unwrap();
+        assert!(index.class_starts.windows(2).filter(|w| w[1] > w[0]).count() >= 12, "{:?}", index.class_starts);
+        let eye = seen(&map, 0.9, 1.1);
+        let cfg = VoteConfig::default();
+        let near = |a: [f64; 2], b: [f32; 2]| (a[0] - b[0] as f64).hypot(a[1] - b[1] as f64) < 1e-3;
+        let (mut tried, mut regional_votes) = (0, 0);
+        for i in 0..map.len() {
+            for j in i + 1..map.len() {
+                let d = (map[i].x - map[j].x).hypot(map[i].y - map[j].y) as f64;
+                if !(45.0..75.0).contains(&d) || !index.eye_basis_usable(&eye, (i, j), &cfg) || tried == 20 {
+                    continue;
+                }
+                tried += 1;
+                let is_true = |v: &Vote| {
+                    index.basis_points(v.basis).is_some_and(|(p, q)| {
+                        let (a, b) = ([map[i].x, map[i].y], [map[j].x, map[j].y]);
+                        (near(p, a) && near(q, b)) || (near(p, b) && near(q, a))
+                    })
+                };
+                let mut best = Vec::new();
+                for order in [(i, j), (j, i)] {
+                    let mut votes = Vec::new();
+                    index.vote(&eye, order, None, &cfg, &mut VoteStats::default(), &mut votes);
+                    best.extend(votes.first().copied());
+                }
+                assert!(best.iter().any(is_true), "basis ({i}, {j}): {best:?}");
+                // A region around the basis keeps it, and its vote is the whole vote's, for the
+                // bases whose midpoints lie in the region (give or take a cell of the Z grid).
+                let (p, q) = ([map[i].x as f64, map[i].y as f64], [map[j].x as f64, map[j].y as f64]);
+                let mid = [(p[0] + q[0]) / 2.0, (p[1] + q[1]) / 2.0];
+                let region = Region::new(mid[0] - 50.0, mid[1] - 50.0, mid[0] + 50.0, mid[1] + 50.0);
+                let filter = index.region_filter(&region);
+                let every = VoteConfig { min_votes: 1, max_candidates: usize::MAX, ..cfg.clone() };
+                for order in [(i, j), (j, i)] {
+                    let (mut all, mut regional) = (Vec::new(), Vec::new());
+                    index.vote(&eye, order, None, &every, &mut VoteStats::default(), &mut all);
+                    index.vote(&eye, order, Some(&filter), &every, &mut VoteStats::default(), &mut regional);
+                    assert!(regional.len() < all.len(), "the region left out nothing");
+                    regional_votes += regional.len();
+                    for v in &regional {
+                        assert!(all.contains(v), "{v:?} is not in the whole vote");
+                        let (a, b) = index.basis_points(v.basis).unwrap();
+                        let m = [(a[0] + b[0]) / 2.0, (a[1] + b[1]) / 2.0];
+                        assert!(region.grown(index.grid.cell_px()).contains(m), "basis at {m:?} outside {region:?}");
+                    }
+                    assert_eq!(
+                        regional.iter().any(is_true),
+                        all.iter().any(is_true),
+                        "basis ({i}, {j}) lost in its region"
+                    );
+                }
+            }
+        }
+        assert_eq!(tried, 20);
+        assert!(regional_votes > 40, "{regional_votes} regional votes");
+    }
 
     #[test]
     fn a_tally_counts_each_eye_point_once_per_basis_and_is_clear_after_draining() {

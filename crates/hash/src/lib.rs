@@ -14,7 +14,7 @@
 //! - Bases are numbered by their class (which way each of their two L-corners opens,
 //!   [`key::basis_class`], unchanged by any similarity: property-tested), then in Z order of their
 //!   midpoints, and every bin is sorted by basis id. So a vote reads only its own class's run of
-//!   each bin (about a sixteenth of the entries), and a map region is a few id runs per class
+//!   each bin (a ninth of the entries on the standard map), and a map region is a few id runs per class
 //!   ([`HashIndex::region_filter`], on top of `waferloc-quadtree`): a regional vote visits only
 //!   that region's entries.
 //! - The table grows linearly with the map's features: bases per feature and neighbours per basis
