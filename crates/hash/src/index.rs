@@ -622,12 +622,20 @@ impl HashIndex {
     /// ascending ranges, none across two classes: the quadtree's answer, computed once per query.
     pub fn region_filter(&self, region: &Region) -> Vec<std::ops::Range<u32>> {
         let cells = self.grid.ranges(region);
-        self.classes()
-            .flat_map(|c| {
-                let start = c.start;
-                cells.index_ranges(&self.basis_zkey[c]).map(move |r| (start + r.start) as u32..(start + r.end) as u32)
-            })
-            .collect()
+        let mut out: Vec<std::ops::Range<u32>> = Vec::new();
+        for c in self.classes() {
+            let (start, first) = (c.start, out.len());
+            for r in cells.index_ranges(&self.basis_zkey[c]) {
+                let r = (start + r.start) as u32..(start + r.end) as u32;
+                // Runs of a class that meet (no basis of it between their cells) are one run: a
+                // vote pays a search per run in every bin it reads.
+                match out.get_mut(first..).and_then(|own| own.last_mut()) {
+                    Some(last) if last.end == r.start => last.end = r.end,
+                    _ => out.push(r),
+                }
+            }
+        }
+        out
     }
 
     /// Each basis class's ids, as index ranges into the bases.

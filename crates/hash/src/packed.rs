@@ -402,10 +402,21 @@ impl BinsView<'_> {
             (Self::Plain(p), None) => f(p.run(b)),
             (Self::Plain(p), Some(ranges)) => {
                 let run = p.run(b);
-                for r in ranges {
-                    let (i, j) = (run.partition_point(|&id| id < r.start), run.partition_point(|&id| id < r.end));
-                    f(&run[i..j.max(i)]);
+                let (Some(first), Some(last)) = (ranges.first(), ranges.last()) else { return };
+                let (i, j) = (run.partition_point(|&id| id < first.start), run.partition_point(|&id| id < last.end));
+                let span = &run[i..j.max(i)];
+                if ranges.len() == 1 {
+                    f(span);
+                    return;
                 }
+                // A region's many runs in one class: the few ids of the class's span, each looked
+                // up among the runs, cost less than a search of the bin per run.
+                scratch.clear();
+                scratch.extend(span.iter().copied().filter(|&id| {
+                    let k = ranges.partition_point(|r| r.end <= id);
+                    ranges.get(k).is_some_and(|r| r.start <= id)
+                }));
+                f(scratch);
             }
             (Self::Packed(p, codes), ranges) => {
                 scratch.clear();
@@ -483,6 +494,7 @@ mod tests {
             for bin in 0..bins.len() + 1 {
                 prop_assert_eq!(collect(&a, bin, None), bins.get(bin).cloned().unwrap_or_default());
                 prop_assert_eq!(collect(&a, bin, Some(&ranges)), collect(&b, bin, Some(&ranges)));
+                prop_assert_eq!(collect(&a, bin, Some(&ranges[..1])), collect(&b, bin, Some(&ranges[..1])));
                 prop_assert_eq!(collect(&a, bin, None), collect(&b, bin, None));
             }
         }
