@@ -308,7 +308,9 @@ pub struct VoteConfig {
     pub voting_k: f64,
     /// Orientation-key tolerance, degrees. Default 4.0.
     pub orientation_tolerance_deg: f64,
-    /// Fewest votes for a candidate. Default 3.
+    /// Fewest votes for a candidate. Default 2: since a vote reads only its basis's class, a
+    /// basis with two votes is rarely an accident, and eye-points with few corners near their
+    /// true basis get a candidate (`docs/BENCHMARKS.md`, "Matches from a grid").
     pub min_votes: u32,
     /// Candidates returned per basis, most votes first. Default 8.
     pub max_candidates: usize,
@@ -316,7 +318,7 @@ pub struct VoteConfig {
 
 impl Default for VoteConfig {
     fn default() -> Self {
-        Self { feature_sigma_px: 0.35, voting_k: 2.5, orientation_tolerance_deg: 4.0, min_votes: 3, max_candidates: 8 }
+        Self { feature_sigma_px: 0.35, voting_k: 2.5, orientation_tolerance_deg: 4.0, min_votes: 2, max_candidates: 8 }
     }
 }
 
