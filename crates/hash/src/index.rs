@@ -8,7 +8,7 @@ use waferloc_quadtree::{Region, ZGrid};
 
 use crate::key::{
     basis_class, corner_class, orientation_key, voting_sigma, wrap_quarter, BasisFrame, Binning, KeySpace,
-    BASIS_CLASSES,
+    BASIS_CLASSES, CORNER_CLASSES,
 };
 use crate::packed::{BinsView, PackedBins, PlainBins};
 use crate::HashError;
@@ -116,7 +116,7 @@ impl IndexConfig {
                 return bad(f, v as f64);
             }
         }
-        if (self.bins_a as u64 * self.bins_b as u64 * self.bins_phi as u64 * 5) > (1 << 28) {
+        if (self.bins_a as u64 * self.bins_b as u64 * self.bins_phi as u64 * CORNER_CLASSES as u64) > (1 << 28) {
             return bad("bins_a", self.bins_a as f64);
         }
         if !(self.quadtree_cell_px.is_finite() && self.quadtree_cell_px >= 1.0) {
@@ -194,7 +194,7 @@ impl IndexConfig {
             bins_a: self.bins_a,
             bins_b: self.bins_b,
             bins_phi: self.bins_phi,
-            corner_classes: if self.corner_classes { 5 } else { 1 },
+            corner_classes: if self.corner_classes { CORNER_CLASSES } else { 1 },
         }
     }
 }

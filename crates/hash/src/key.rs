@@ -99,9 +99,13 @@ pub struct KeySpace {
     pub bins_b: u32,
     /// Bins of the orientation key over 90°.
     pub bins_phi: u32,
-    /// Classes of corner direction per point ([`corner_class`]): 5, or 1 to ignore directions.
+    /// Classes of corner direction per point ([`corner_class`]): [`CORNER_CLASSES`], or 1 to
+    /// ignore directions.
     pub corner_classes: u32,
 }
+
+/// Direction classes of a corner ([`corner_class`]): four quadrants, and none.
+pub const CORNER_CLASSES: u32 = 5;
 
 /// The direction class of a corner under a basis of direction `angle` and orientation key `phi`:
 /// which quadrant, counted from the layout axis nearest the basis direction (`angle + phi`), its
@@ -115,8 +119,8 @@ pub fn corner_class(bisector: f64, angle: f64, phi: f64) -> u32 {
     (((bisector - angle - phi).rem_euclid(std::f64::consts::TAU) / q).floor() as u32).min(3)
 }
 
-/// Classes of a basis by its two corners' direction classes ([`corner_class`], five each).
-pub const BASIS_CLASSES: usize = 25;
+/// Classes of a basis by its two corners' direction classes ([`corner_class`]).
+pub const BASIS_CLASSES: usize = (CORNER_CLASSES * CORNER_CLASSES) as usize;
 
 /// The class of a basis from `p1` to `p2` (direction `angle`, orientation key `phi`) whose
 /// corners' bisectors are `bisector1` and `bisector2`: which quadrant each corner opens into,
@@ -124,7 +128,7 @@ pub const BASIS_CLASSES: usize = 25;
 /// for the index's bases, both L-corners, each bisector lies 45° from its quadrant's edges, so a
 /// basis's class survives blur, noise and a few degrees' error in the grid's orientation.
 pub fn basis_class(bisector1: f64, bisector2: f64, angle: f64, phi: f64) -> usize {
-    (corner_class(bisector1, angle, phi) * 5 + corner_class(bisector2, angle, phi)) as usize
+    (corner_class(bisector1, angle, phi) * CORNER_CLASSES + corner_class(bisector2, angle, phi)) as usize
 }
 
 /// `ρ(s)` of the equal-area remap.

@@ -30,36 +30,29 @@ impl ReachGrid {
     pub(crate) fn new(points: &[[f64; 2]], field: (u32, u32), reach: f64) -> Self {
         let cols = (field.0 as f64 / CELL_PX).ceil().max(1.0) as usize;
         let rows = (field.1 as f64 / CELL_PX).ceil().max(1.0) as usize;
-        // The cells a point's reach disc touches: those of its bounding box (a superset, which
-        // keeps the invariant).
-        let span = |p: [f64; 2]| {
-            let lo = |v: f64, n: usize| (((v - reach) / CELL_PX).floor().max(0.0) as usize).min(n);
-            let hi = |v: f64, n: usize| (((v + reach) / CELL_PX).floor() + 1.0).clamp(0.0, n as f64) as usize;
-            (lo(p[0], cols)..hi(p[0], cols), lo(p[1], rows)..hi(p[1], rows))
+        // Each finite point with the cells its reach disc touches: those of its bounding box (a
+        // superset, which keeps the invariant), as indices into the grid.
+        let lo = |v: f64, n: usize| (((v - reach) / CELL_PX).floor().max(0.0) as usize).min(n);
+        let hi = |v: f64, n: usize| (((v + reach) / CELL_PX).floor() + 1.0).clamp(0.0, n as f64) as usize;
+        let cells = || {
+            points.iter().enumerate().filter(|(_, p)| p[0].is_finite() && p[1].is_finite()).flat_map(move |(i, p)| {
+                let xs = lo(p[0], cols)..hi(p[0], cols);
+                (lo(p[1], rows)..hi(p[1], rows)).flat_map(move |y| xs.clone().map(move |x| (i as u32, y * cols + x)))
+            })
         };
+        // Two passes, as a compressed row layout is built: count per cell, then fill.
         let mut starts = vec![0u32; cols * rows + 1];
-        for &p in points.iter().filter(|p| p[0].is_finite() && p[1].is_finite()) {
-            let (xs, ys) = span(p);
-            for y in ys {
-                for x in xs.clone() {
-                    starts[y * cols + x + 1] += 1;
-                }
-            }
+        for (_, c) in cells() {
+            starts[c + 1] += 1;
         }
         for c in 1..starts.len() {
             starts[c] += starts[c - 1];
         }
         let mut next = starts.clone();
         let mut ids = vec![0u32; starts[cols * rows] as usize];
-        for (i, &p) in points.iter().enumerate().filter(|(_, p)| p[0].is_finite() && p[1].is_finite()) {
-            let (xs, ys) = span(p);
-            for y in ys {
-                for x in xs.clone() {
-                    let slot = &mut next[y * cols + x];
-                    ids[*slot as usize] = i as u32;
-                    *slot += 1;
-                }
-            }
+        for (i, c) in cells() {
+            ids[next[c] as usize] = i;
+            next[c] += 1;
         }
         Self { reach, field: (field.0 as f64, field.1 as f64), cols, rows, starts, ids }
     }
