@@ -380,10 +380,16 @@ pub fn run(root: &Path, opts: &EvalOptions) -> Result<()> {
         "## Time per eye-point, one thread, features to decision ({} eye-points)\n\nmedian {:.2} ms, p95 {:.2} ms; of which corner detection median {:.2} ms.\n\n",
         timing.n, timing.median_ms, timing.p95_ms, timing.features_median_ms
     ));
+    md.push_str("| answer | eye-points | median ms | p95 ms |\n|---|---|---|---|\n");
+    for (status, (n, med, p95)) in &timing.by_status {
+        md.push_str(&format!("| {status} | {n} | {med:.2} | {p95:.2} |\n"));
+    }
+    md.push('\n');
     let n = records.len().max(1) as f64;
     md.push_str(&format!(
-        "Work per eye-point (main pass, mean): {:.0} corners, {:.0} bins and {:.0} index entries visited, {:.1} verifications.\n\n",
+        "Work per eye-point (main pass, mean): {:.0} corners, {:.2} bases voted, {:.0} bins and {:.0} index entries visited, {:.1} verifications.\n\n",
         records.iter().map(|r| r.trace.eye_features as f64).sum::<f64>() / n,
+        records.iter().map(|r| r.trace.bases_tried as f64).sum::<f64>() / n,
         records.iter().map(|r| r.trace.stats.bins as f64).sum::<f64>() / n,
         records.iter().map(|r| r.trace.stats.entries as f64).sum::<f64>() / n,
         records.iter().map(|r| r.trace.verifications as f64).sum::<f64>() / n,
@@ -447,6 +453,8 @@ struct Timing {
     median_ms: f64,
     p95_ms: f64,
     features_median_ms: f64,
+    /// Per answer status (`Localization::status`): eye-points, median and p95 ms.
+    by_status: BTreeMap<&'static str, (usize, f64, f64)>,
 }
 
 fn timing_pass(wafer: &Wafer, localizer: &Localizer, n: u64) -> Result<Timing> {
@@ -460,10 +468,13 @@ fn timing_pass(wafer: &Wafer, localizer: &Localizer, n: u64) -> Result<Timing> {
         .collect::<Result<_, _>>()?;
     let mut total = Vec::with_capacity(imgs.len());
     let mut feats = Vec::with_capacity(imgs.len());
+    let mut per_status: BTreeMap<&'static str, Vec<f64>> = BTreeMap::new();
     for img in &imgs {
         let t = Instant::now();
-        std::hint::black_box(localizer.localize(img)?);
-        total.push(t.elapsed().as_secs_f64() * 1e3);
+        let answer = std::hint::black_box(localizer.localize(img)?);
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        total.push(ms);
+        per_status.entry(answer.status()).or_default().push(ms);
         let t = Instant::now();
         std::hint::black_box(waferloc_features::detect_corners(img, &localizer.config().detector)?);
         feats.push(t.elapsed().as_secs_f64() * 1e3);
@@ -473,6 +484,10 @@ fn timing_pass(wafer: &Wafer, localizer: &Localizer, n: u64) -> Result<Timing> {
         median_ms: quantile(&mut total, 0.5),
         p95_ms: quantile(&mut total, 0.95),
         features_median_ms: quantile(&mut feats, 0.5),
+        by_status: per_status
+            .into_iter()
+            .map(|(k, mut v)| (k, (v.len(), quantile(&mut v, 0.5), quantile(&mut v, 0.95))))
+            .collect(),
     })
 }
 

@@ -57,9 +57,16 @@ pub struct LocalizerConfig {
     /// See `pooled_candidates`.
     #[serde(default)]
     pub pooled_verifications: usize,
-    /// Stop early once a pose has been accepted with log10 false alarms at most this
-    /// (and at least two bases have been tried). Default −60.
+    /// Stop early once a pose has been accepted with log10 false alarms at most this, explaining
+    /// at least `early_stop_explained` of the eye-point's corners. Default −60.
     pub early_stop_log10: f64,
+    /// See `early_stop_log10`: the share of the eye-point's corners that a pose must explain
+    /// (as inliers) to end the search. A shifted copy of repeated structure can pass the chance
+    /// test while explaining only part of the view, and a later basis may find the pose that
+    /// explains it all; under process variation and obliteration a true pose commonly explains
+    /// a third of the corners. Default 0.3 (`docs/BENCHMARKS.md`, "Earlier stops").
+    #[serde(default = "default_early_stop_explained")]
+    pub early_stop_explained: f64,
     /// Edge samples of the eye-point, for the edge evidence (the map's `MapConfig::edges` should
     /// be the same). Edge evidence needs a map built from pixels (`WaferMap::edges`).
     #[serde(default)]
@@ -110,6 +117,10 @@ pub struct LocalizerConfig {
     /// refined on the edges"). Default 1.3.
     #[serde(default = "default_edge_disagreement_ratio")]
     pub edge_disagreement_ratio: f64,
+}
+
+fn default_early_stop_explained() -> f64 {
+    0.3
 }
 
 fn default_edge_disagreement_ratio() -> f64 {
@@ -171,6 +182,7 @@ impl Default for LocalizerConfig {
             ambiguity_ratio: 0.85,
             distinct_px: 3.0,
             early_stop_log10: -60.0,
+            early_stop_explained: default_early_stop_explained(),
             screened_candidates: 0,
             pooled_candidates: 1000,
             pooled_verifications: 0,
@@ -244,6 +256,9 @@ impl LocalizerConfig {
             if !(x.is_finite() && x >= 0.0) {
                 return bad(f, x);
             }
+        }
+        if !(self.early_stop_explained.is_finite() && (0.0..=1.0).contains(&self.early_stop_explained)) {
+            return bad("early_stop_explained", self.early_stop_explained);
         }
         if self.edge_disagreement_ratio.is_nan() || self.edge_disagreement_ratio < 1.0 {
             return bad("edge_disagreement_ratio", self.edge_disagreement_ratio);
@@ -381,6 +396,10 @@ pub struct Trace {
     pub stats: VoteStats,
     /// Verifications run.
     pub verifications: usize,
+    /// Bases voted (fewer than `answers.len()` after an early stop, none when the eye-point has
+    /// too few corners or no basis).
+    #[serde(default)]
+    pub bases_tried: usize,
 }
 
 /// A window `center ± tolerance` on a quantity a tool knows roughly (degrees for angles).
@@ -549,6 +568,7 @@ impl<'m> Localizer<'m> {
             eye_features: corners.len(),
             stats: VoteStats::default(),
             verifications: 0,
+            bases_tried: 0,
         };
         let fill = |trace: &mut Trace, answer: Localization| {
             while trace.answers.len() < k_max {
@@ -593,6 +613,7 @@ impl<'m> Localizer<'m> {
         let mut pending: Vec<Pending> = Vec::new();
         let mut any_candidate = false;
         for (k, &(e1, e2)) in bases.iter().enumerate() {
+            trace.bases_tried = k + 1;
             for order in [(e1, e2), (e2, e1)] {
                 votes.clear();
                 pending.clear();
@@ -697,13 +718,13 @@ impl<'m> Localizer<'m> {
                 }
             }
             let answer = self.decide(&mut scored, trace.verifications, any_candidate, &eye_features, edges.as_ref());
-            // Stop early only on a pose that explains most of the eye-point: a shifted copy of
-            // repeated structure can pass the chance test while explaining only part of it, and
-            // the next bases may find the pose that explains it all.
-            let stop = k + 1 >= 2
-                && answer.found().is_some_and(|f| {
-                    f.false_alarm_log10 <= cfg.early_stop_log10 && 2 * f.inliers >= eye_features.points().len()
-                });
+            // Stop early only on a pose that explains a good share of the eye-point: a shifted
+            // copy of repeated structure can pass the chance test while explaining only part of
+            // it, and the next bases may find the pose that explains it all.
+            let stop = answer.found().is_some_and(|f| {
+                f.false_alarm_log10 <= cfg.early_stop_log10
+                    && f.inliers as f64 >= cfg.early_stop_explained * eye_features.points().len() as f64
+            });
             // Edges screen for the eye-points whose votes rank no pose that holds; once one is
             // found, vote order is enough.
             if answer.found().is_some() {

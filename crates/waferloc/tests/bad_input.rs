@@ -265,6 +265,17 @@ fn cases() -> Vec<Case> {
             Error("max_false_alarm_log10"),
         ),
         (
+            "early stop on more than every corner",
+            Box::new(move || {
+                localize_with(
+                    constant(8, 8, 0.0),
+                    LocalizerConfig { early_stop_explained: 1.5, ..cfg() },
+                    Prior::default(),
+                )
+            }),
+            Error("early_stop_explained"),
+        ),
+        (
             "zero bases",
             Box::new(move || {
                 localize_with(constant(8, 8, 0.0), LocalizerConfig { max_bases: 0, ..cfg() }, Prior::default())
