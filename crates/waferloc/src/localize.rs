@@ -63,8 +63,8 @@ pub struct LocalizerConfig {
     /// See `early_stop_log10`: the share of the eye-point's corners that a pose must explain
     /// (as inliers) to end the search. A shifted copy of repeated structure can pass the chance
     /// test while explaining only part of the view, and a later basis may find the pose that
-    /// explains it all; under process variation and obliteration a true pose commonly explains
-    /// a third of the corners. Default 0.3 (`docs/BENCHMARKS.md`, "Earlier stops").
+    /// explains it all. Default 0.3: with a half, a quick-gate eye-point voted 5.5 bases on
+    /// average, with 0.3 4.3, with the same hits (`docs/BENCHMARKS.md`, "Earlier stops").
     #[serde(default = "default_early_stop_explained")]
     pub early_stop_explained: f64,
     /// Edge samples of the eye-point, for the edge evidence (the map's `MapConfig::edges` should
