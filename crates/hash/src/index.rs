@@ -837,11 +837,8 @@ mod tests {
     /// L-corners of a layout turned by `grid` rad: scattered over 600 × 600 px (900 of them are
     /// about an eye-point's density), each opening into one of the four quadrants, edges along
     /// the grid.
-    fn l_corners(grid: f32, n: usize, mut state: u64) -> Vec<Corner> {
-        let mut next = move || {
-            state = state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
-            (state >> 33) as f32 / (1u64 << 31) as f32
-        };
+    fn l_corners(grid: f32, n: usize, seed: u64) -> Vec<Corner> {
+        let mut next = crate::unit_sequence(seed);
         let wrap = |a: f32| (a + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU) - std::f32::consts::PI;
         (0..n)
             .map(|_| {

@@ -377,7 +377,7 @@ mod tests {
             let (b1, b2) = (bisector(quadrants.0), bisector(quadrants.1));
             let f = BasisFrame::new(p1, p2).unwrap();
             let class = basis_class(b1, b2, f.angle, orientation_key(grid, grid, f.angle));
-            prop_assert_eq!(class, (quadrants.0 * 5 + quadrants.1) as usize);
+            prop_assert_eq!(class, (quadrants.0 * CORNER_CLASSES + quadrants.1) as usize);
             // The same basis seen through a similarity, its corners measured with errors.
             let t = [scale * angle.cos(), scale * angle.sin(), tx, ty];
             let g = BasisFrame::new(apply(t, p1), apply(t, p2)).unwrap();

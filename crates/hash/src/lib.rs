@@ -32,6 +32,15 @@ pub mod packed;
 mod raw;
 mod select;
 
+/// The tests' seeded generator: uniform in `[0, 1)`, the same sequence for the same seed.
+#[cfg(test)]
+pub(crate) fn unit_sequence(mut state: u64) -> impl FnMut() -> f32 {
+    move || {
+        state = state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+        (state >> 33) as f32 / (1u64 << 31) as f32
+    }
+}
+
 pub use index::{Basis, HashIndex, IndexConfig, MemoryAccount, SharedCodes, Vote, VoteConfig, VoteStats};
 pub use key::Binning;
 pub use select::select_bases;

@@ -146,11 +146,7 @@ mod tests {
     fn field_of_corners(is_l: impl Fn(usize) -> bool) -> Vec<Corner> {
         let grid = 0.2f32;
         let mut corners: Vec<Corner> = Vec::new();
-        let mut state = 12345u64;
-        let mut next = || {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (state >> 33) as f32 / (1u64 << 31) as f32
-        };
+        let mut next = crate::unit_sequence(12345);
         while corners.len() < 60 {
             let (x, y) = (10.0 + 236.0 * next(), 10.0 + 236.0 * next());
             if corners.iter().any(|c| (c.x - x).hypot(c.y - y) < 8.0) {
