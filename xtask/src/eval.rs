@@ -725,6 +725,22 @@ fn predicted_vs_observed(records: &[Record], k: usize) -> String {
         fa_nfa.iter().filter(|&&v| v > -40.0).count(),
         fa_nfa.iter().filter(|&&v| v > -50.0).count(),
         fa_nfa.iter().filter(|&&v| v > -60.0).count(),
+    ) + &ruled_out_rivals(records, k)
+}
+
+/// The answers found only because rival poses were ruled out (`Found::rivals_ruled_out`), and
+/// how many of them are right: what settling ambiguity wins and what it risks.
+fn ruled_out_rivals(records: &[Record], k: usize) -> String {
+    let settled: Vec<&Record> =
+        records.iter().filter(|r| r.trace.answers[k].found().is_some_and(|f| f.rivals_ruled_out > 0)).collect();
+    let hits = settled.iter().filter(|r| r.outcomes[k].0 == Outcome::Hit).count();
+    let rivals: usize = settled.iter().filter_map(|r| r.trace.answers[k].found()).map(|f| f.rivals_ruled_out).sum();
+    format!(
+        "Answers found with rival poses ruled out (`LocalizerConfig::ambiguity_settle_log10`; else ambiguous): {} ({} rivals), of which {} hits and {} false alarms.\n\n",
+        settled.len(),
+        rivals,
+        hits,
+        settled.len() - hits
     )
 }
 

@@ -510,6 +510,32 @@ pub fn verify(
     })
 }
 
+/// Which eye features the map points under `transform` (eye px → map px; the features taken as
+/// moved `shift_px` along their bisectors, as [`Hypothesis::shift_px`]) land on, within `tol` eye
+/// px and agreeing in direction: one flag per eye feature. Two poses' supports are compared on
+/// these (the caller's ambiguity test).
+pub fn explained(
+    eye: &EyeFeatures,
+    map: MapPoints,
+    transform: &Similarity,
+    shift_px: f64,
+    tol: f64,
+    cfg: &VerifyConfig,
+) -> Vec<bool> {
+    let mut flags = vec![false; eye.points.len()];
+    let Some(to_eye) = transform.inverse() else { return flags };
+    let gate = Gate {
+        map_dirs: map.directions,
+        rotation: to_eye.b.atan2(to_eye.a),
+        tolerance: cfg.direction_tolerance_deg.to_radians(),
+    };
+    let projected = project(map.points, &to_eye, eye.field, cfg.border_px);
+    for (ei, _, _) in correspond(eye, &projected, tol, &gate, shift_px) {
+        flags[ei as usize] = true;
+    }
+    flags
+}
+
 /// The chance that a map point lands on an eye feature at a *wrong* pose near `transform`,
 /// measured rather than modelled: the pose is shifted in the eye frame by 24 vectors (8
 /// directions × 4, 9 and 16 px) and the matches each shifted pose finds are counted. Structured
@@ -597,6 +623,39 @@ mod tests {
             assert!(!want.is_empty(), "tol {tol}: no matches to compare");
             assert_eq!(got, want, "tol {tol}, shift {shift}");
         }
+    }
+
+    #[test]
+    fn explained_flags_the_features_a_pose_lays_map_points_on() {
+        // Half the map's points seen in the eye (the rest are eye noise): at the true pose
+        // exactly the seen ones are explained; moved 6 px, next to none.
+        let truth = Similarity { a: 0.95, b: -0.1, tx: 30.0, ty: 50.0 };
+        let map = lcg_points(300, 21, 400.0);
+        let to_eye = truth.inverse().unwrap();
+        let mut eye_pts = Vec::new();
+        let mut seen = Vec::new();
+        for (i, &m) in map.iter().enumerate() {
+            let q = to_eye.apply(m);
+            if i % 2 == 0 && q[0] > 4.0 && q[1] > 4.0 && q[0] < 251.0 && q[1] < 251.0 {
+                eye_pts.push(q);
+                seen.push(true);
+            }
+        }
+        for q in lcg_points(40, 22, 256.0) {
+            eye_pts.push(q);
+            seen.push(false);
+        }
+        let eye = EyeFeatures::new(eye_pts, (256, 256)).unwrap();
+        let side = MapPoints { points: &map, directions: &[] };
+        let cfg = VerifyConfig::default();
+        let at_truth = explained(&eye, side, &truth, 0.0, 1.0, &cfg);
+        let agree = at_truth.iter().zip(&seen).filter(|(a, b)| a == b).count();
+        // A noise point may fall within 1 px of an unseen map point by chance.
+        assert!(agree + 3 >= seen.len(), "{agree} of {} agree", seen.len());
+        assert!(seen.iter().zip(&at_truth).all(|(s, a)| !s || *a), "a seen feature not explained");
+        let moved = Similarity { tx: truth.tx + 6.0, ..truth };
+        let off = explained(&eye, side, &moved, 0.0, 1.0, &cfg).iter().filter(|&&f| f).count();
+        assert!(off * 10 < seen.iter().filter(|&&s| s).count(), "{off} explained 6 px off");
     }
 
     #[test]

@@ -8,8 +8,8 @@ use waferloc_features::{
 use waferloc_hash::{select_bases, Vote, VoteConfig, VoteStats};
 use waferloc_quadtree::Region;
 use waferloc_verify::{
-    chance_log10, fit_precision, local_chance_rate, model_chance_rate, verify, Coverage, EyeFeatures, Hypothesis,
-    MapPoints, Similarity, VerifyConfig,
+    chance_log10, explained, fit_precision, local_chance_rate, model_chance_rate, verify, Coverage, EyeFeatures,
+    Hypothesis, MapPoints, Similarity, VerifyConfig,
 };
 
 use crate::edges::{EyeEdges, FIRM_ANCHOR_WEIGHT, REFINE_ANCHOR_WEIGHT};
@@ -39,6 +39,16 @@ pub struct LocalizerConfig {
     /// A second distinct pose whose inliers reach this fraction of the best's makes the answer
     /// ambiguous. Default 0.85.
     pub ambiguity_ratio: f64,
+    /// A rival pose that would make the answer ambiguous is ruled out when the eye features only
+    /// the best pose explains are too many to be accidents of its map points, were the rival
+    /// right: log10 of that chance (Binomial, at the best pose's measured chance rate, less
+    /// log10 of the number of rivals) at most this, while the features only the rival explains
+    /// could be accidents of its own (chance above 1 %). A row of pads shifted by its pitch
+    /// explains the pads but not the traces that leave them, and its map's traces fall where
+    /// the view has none; a lattice shift of a pure array explains what the best does, and stays.
+    /// Default −6; `None`: every rival counts.
+    #[serde(default = "default_ambiguity_settle_log10")]
+    pub ambiguity_settle_log10: Option<f64>,
     /// Poses whose centres differ by more than this are distinct, map px. Default 3.
     pub distinct_px: f64,
     /// Screening: when above 0, each vote returns up to this many candidates, each is scored by
@@ -114,9 +124,14 @@ pub struct LocalizerConfig {
     /// (RMS) than the corners' own fit, even when refined again with the corners held five
     /// times as firmly, is no answer: corners and edges disagree, as where a
     /// periodic structure or a changed layer misleads one of them (`docs/BENCHMARKS.md`, "Poses
-    /// refined on the edges"). Default 1.3.
+    /// refined on the edges"). Moves under 0.05 px RMS never disagree: a noiseless view's
+    /// corners fit to far less than that. Default 1.3.
     #[serde(default = "default_edge_disagreement_ratio")]
     pub edge_disagreement_ratio: f64,
+}
+
+fn default_ambiguity_settle_log10() -> Option<f64> {
+    Some(-6.0)
 }
 
 fn default_early_stop_explained() -> f64 {
@@ -180,6 +195,7 @@ impl Default for LocalizerConfig {
             max_false_alarm_log10: -30.0,
             hypotheses_per_verification: 20.0,
             ambiguity_ratio: 0.85,
+            ambiguity_settle_log10: default_ambiguity_settle_log10(),
             distinct_px: 3.0,
             early_stop_log10: -60.0,
             early_stop_explained: default_early_stop_explained(),
@@ -244,6 +260,7 @@ impl LocalizerConfig {
             ("ambiguity_ratio", self.ambiguity_ratio),
             ("distinct_px", self.distinct_px),
             ("edge_rescue_log10", self.edge_rescue_log10.unwrap_or(0.0)),
+            ("ambiguity_settle_log10", self.ambiguity_settle_log10.unwrap_or(0.0)),
             ("edge_disagreement_ratio", self.edge_disagreement_ratio),
         ] {
             if !x.is_finite() {
@@ -311,6 +328,11 @@ pub struct Found {
     /// 1.96 of it bounds 95 % of the errors.
     #[serde(default)]
     pub scale_sd: Option<f64>,
+    /// Distinct poses that explained nearly as many eye features (and would have made the answer
+    /// ambiguous), ruled out because the features only this pose explains are too many to be
+    /// chance were one of them right ([`LocalizerConfig::ambiguity_settle_log10`]).
+    #[serde(default)]
+    pub rivals_ruled_out: usize,
 }
 
 /// Why nothing was found.
@@ -506,8 +528,14 @@ struct Scored {
     /// log10 chance of this pose by accident (measured rate, best tolerance), once computed:
     /// `decide` runs after every basis and the best pose rarely changes.
     chance_log10: Option<f64>,
-    /// The lattice repeats of this pose, once computed.
-    repeats: Option<Vec<[f64; 4]>>,
+    /// The chance rate per map point behind `chance_log10` (measured or modelled, the larger).
+    chance_rate: f64,
+    /// The lattice repeats of this pose that it does not outweigh, and how many it does, once
+    /// computed.
+    repeats: Option<(Vec<[f64; 4]>, usize)>,
+    /// Rivals weighed against this pose: each one's centre, and the log10 chances of the
+    /// features only this pose explains and of those only the rival explains.
+    rival_chances: Vec<([f64; 2], f64, f64)>,
     /// log10 chance of its edge agreement by accident, once computed.
     edge_chance_log10: Option<f64>,
     /// The pose refined on the edges, once computed (`Some(None)`: it could not be).
@@ -778,7 +806,9 @@ impl<'m> Localizer<'m> {
             center,
             matches,
             chance_log10: None,
+            chance_rate: 1.0,
             repeats: None,
+            rival_chances: Vec::new(),
             edge_chance_log10: None,
             refined: None,
         });
@@ -789,7 +819,7 @@ impl<'m> Localizer<'m> {
     /// turned by 180° about the point where the eye-point's features and the map's meet most often
     /// in the middle (Manhattan rectangles match themselves turned half a circle), each
     /// re-verified. Empty when neither explains the eye-point as well.
-    fn repeats(&self, best: &Scored, eye: &EyeFeatures) -> Vec<[f64; 4]> {
+    fn repeats(&self, best: &Scored, eye: &EyeFeatures) -> Vec<Hypothesis> {
         // The map points under the best pose, read once for both kinds of repeat.
         let (pts, _) = self.map.points_near(&best.hypothesis.transform, eye.field());
         let mut out = self.lattice_repeats(best, &pts, eye);
@@ -803,7 +833,7 @@ impl<'m> Localizer<'m> {
     /// `ambiguity_ratio`: a layout's half-turn commonly explains most of a view, and when it
     /// explains fewer points than the best pose, the best pose is the right one; when it explains
     /// as many or more, the best pose was a coin toss or wrong.)
-    fn half_turns(&self, best: &Scored, pts: &[[f64; 2]], eye: &EyeFeatures) -> Vec<[f64; 4]> {
+    fn half_turns(&self, best: &Scored, pts: &[[f64; 2]], eye: &EyeFeatures) -> Vec<Hypothesis> {
         let cfg = &self.config;
         let field = eye.field();
         let t = best.hypothesis.transform;
@@ -837,7 +867,7 @@ impl<'m> Localizer<'m> {
             let side = MapPoints { points: &sp, directions: &sd };
             if let Some(h) = verify(eye, side, &turned, &cfg.verify, 11) {
                 if h.inliers.len() >= best.hypothesis.inliers.len() {
-                    out.push(h.transform.to_array());
+                    out.push(h);
                     break;
                 }
             }
@@ -854,7 +884,7 @@ impl<'m> Localizer<'m> {
     /// inliers have a map point again at the shifted place — an array whose motif nearly repeats
     /// within its cell matches itself at a fraction of its pitch, which no displacement among
     /// the field's own points shows.
-    fn lattice_repeats(&self, best: &Scored, pts: &[[f64; 2]], eye: &EyeFeatures) -> Vec<[f64; 4]> {
+    fn lattice_repeats(&self, best: &Scored, pts: &[[f64; 2]], eye: &EyeFeatures) -> Vec<Hypothesis> {
         let cfg = &self.config;
         let field = eye.field();
         let t = best.hypothesis.transform;
@@ -883,7 +913,7 @@ impl<'m> Localizer<'m> {
                 if dist(c, best.center) > cfg.distinct_px
                     && h.inliers.len() as f64 >= cfg.ambiguity_ratio * n_best as f64
                 {
-                    out.push(h.transform.to_array());
+                    out.push(h);
                 }
             }
         }
@@ -895,7 +925,7 @@ impl<'m> Localizer<'m> {
     /// accidents likelier than the density model says, at three tolerances (chance matches spread
     /// over the whole tolerance disc, true ones crowd its centre), the best of the three paying
     /// for the choice.
-    fn chance_by_accident(&self, s: &Scored, eye: &EyeFeatures) -> f64 {
+    fn chance_by_accident(&self, s: &Scored, eye: &EyeFeatures) -> (f64, f64) {
         let cfg = &self.config;
         let t = s.hypothesis.transform;
         let (pts, dirs) = self.map.points_near(&t, eye.field());
@@ -903,14 +933,63 @@ impl<'m> Localizer<'m> {
         let p_full = local.max(model_chance_rate(eye, &cfg.verify));
         let distances = &s.hypothesis.residuals_px;
         let tau = cfg.verify.inlier_tolerance_px;
-        [0.5, 0.7, 1.0]
+        let chance = [0.5, 0.7, 1.0]
             .iter()
             .map(|f| {
                 let k = distances.iter().filter(|&&d| d <= f * tau).count();
                 let p = (p_full * f * f).min(1.0);
                 3f64.log10() + chance_log10(k, s.hypothesis.tested, p)
             })
-            .fold(f64::INFINITY, f64::min)
+            .fold(f64::INFINITY, f64::min);
+        (chance, p_full)
+    }
+
+    /// The transforms of `rivals` less those `best` outweighs, and how many it does
+    /// ([`LocalizerConfig::ambiguity_settle_log10`]; none when settling is off). `best`
+    /// outweighs a rival when the eye features that only it explains (its inliers farther than
+    /// `SETTLE_REACH` τ from every map point under the rival) are too many to be accidents of its
+    /// other map points at its chance rate, while those only the rival explains could be
+    /// accidents of the rival's own. The chances are kept with `best`: `decide` runs after every
+    /// basis, and the same rivals come back.
+    fn unsettled(&self, best: &mut Scored, rivals: &[&Hypothesis], eye: &EyeFeatures) -> (Vec<[f64; 4]>, usize) {
+        let Some(threshold) = self.config.ambiguity_settle_log10.filter(|_| !rivals.is_empty()) else {
+            return (rivals.iter().map(|r| r.transform.to_array()).collect(), 0);
+        };
+        let threshold = threshold - (rivals.len() as f64).log10();
+        let cfg = &self.config;
+        let reach = SETTLE_REACH * cfg.verify.inlier_tolerance_px;
+        // The eye features a pose's map points land on within the reach.
+        let near = |h: &Hypothesis| {
+            let (pts, dirs) = self.map.points_near(&h.transform, eye.field());
+            explained(eye, MapPoints { points: &pts, directions: &dirs }, &h.transform, h.shift_px, reach, &cfg.verify)
+        };
+        let only = |h: &Hypothesis, other: &[bool]| h.inliers.iter().filter(|&&(e, _)| !other[e as usize]).count();
+        // Trials: the map points of a pose less those on what both explain.
+        let p = best.chance_rate;
+        let chance = |h: &Hypothesis, k: usize| chance_log10(k, h.tested.saturating_sub(h.inliers.len() - k), p);
+        let mut near_best: Option<Vec<bool>> = None;
+        let mut left = Vec::new();
+        for rival in rivals {
+            let center = rival.transform.apply(eye_center(eye.field()));
+            let known = best.rival_chances.iter().find(|c| dist(c.0, center) <= cfg.distinct_px);
+            let (best_chance, rival_chance) = match known {
+                Some(&(_, b, r)) => (b, r),
+                None => {
+                    let near_best = near_best.get_or_insert_with(|| near(&best.hypothesis));
+                    let b = chance(&best.hypothesis, only(&best.hypothesis, &near(rival)));
+                    let r = chance(rival, only(rival, near_best));
+                    best.rival_chances.push((center, b, r));
+                    (b, r)
+                }
+            };
+            // A rival that explains as many features is never outweighed: nothing ranks them.
+            let fewer = rival.inliers.len() < best.hypothesis.inliers.len();
+            if !(fewer && best_chance <= threshold && rival_chance > RIVAL_ACCIDENT_LOG10) {
+                left.push(rival.transform.to_array());
+            }
+        }
+        let ruled_out = rivals.len() - left.len();
+        (left, ruled_out)
     }
 
     fn decide(
@@ -938,7 +1017,8 @@ impl<'m> Localizer<'m> {
                 .then(a.hypothesis.chance_log10.total_cmp(&b.hypothesis.chance_log10))
         });
         if scored[0].chance_log10.is_none() {
-            scored[0].chance_log10 = Some(self.chance_by_accident(&scored[0], eye));
+            let (chance, rate) = self.chance_by_accident(&scored[0], eye);
+            (scored[0].chance_log10, scored[0].chance_rate) = (Some(chance), rate);
         }
         let mut best_nfa = budget + scored[0].chance_log10.unwrap_or(0.0);
         // Corners short of the threshold but well past chance: the edges may make up the rest.
@@ -966,16 +1046,23 @@ impl<'m> Localizer<'m> {
                 best_transform: Some(best.hypothesis.transform.to_array()),
             });
         }
-        let rivals: Vec<[f64; 4]> = scored[1..]
+        let (first, rest) = scored.split_at_mut(1);
+        let best = &mut first[0];
+        let rivals: Vec<&Hypothesis> = rest
             .iter()
             .filter(|s| s.hypothesis.inliers.len() as f64 >= cfg.ambiguity_ratio * best.hypothesis.inliers.len() as f64)
-            .map(|s| s.hypothesis.transform.to_array())
+            .map(|s| &s.hypothesis)
             .collect();
+        let (rivals, mut ruled_out) = self.unsettled(best, &rivals, eye);
         let repeats = if rivals.is_empty() {
             if scored[0].repeats.is_none() {
-                scored[0].repeats = Some(self.repeats(&scored[0], eye));
+                let repeats = self.repeats(&scored[0], eye);
+                let repeats: Vec<&Hypothesis> = repeats.iter().collect();
+                scored[0].repeats = Some(self.unsettled(&mut scored[0], &repeats, eye));
             }
-            scored[0].repeats.clone().unwrap_or_default()
+            let (repeats, n) = scored[0].repeats.clone().unwrap_or_default();
+            ruled_out += n;
+            repeats
         } else {
             Vec::new()
         };
@@ -988,7 +1075,11 @@ impl<'m> Localizer<'m> {
         }
         let best = &mut scored[0];
         let corner_rms_px = rms_to(&best.matches, &best.hypothesis.transform);
-        let agrees = |r: &Similarity| rms_to(&best.matches, r) <= cfg.edge_disagreement_ratio * corner_rms_px;
+        // Below `AGREEMENT_FLOOR_PX` no two fits disagree: a noiseless view fits its corners to
+        // a hundred-thousandth of a px, and any refinement moves them more times that.
+        let agrees = |r: &Similarity| {
+            rms_to(&best.matches, r) <= (cfg.edge_disagreement_ratio * corner_rms_px).max(AGREEMENT_FLOOR_PX)
+        };
         let refined = *best.refined.get_or_insert_with(|| {
             let (raster, e) = edges.filter(|_| cfg.edge_refinement)?;
             let t = &best.hypothesis.transform;
@@ -1012,7 +1103,7 @@ impl<'m> Localizer<'m> {
                 transform: best.hypothesis.transform.to_array(),
             });
         }
-        found(best, best_nfa, eye.field(), &cfg.shared_error, refined)
+        found(best, best_nfa, eye.field(), &cfg.shared_error, refined, ruled_out)
     }
 }
 
@@ -1023,7 +1114,14 @@ fn rms_to(matches: &[([f64; 2], [f64; 2])], t: &Similarity) -> f64 {
 }
 
 /// The answer `s`, with log10 expected false alarms `nfa`, at `refined` when the pose was refined.
-fn found(s: &Scored, nfa: f64, field: (u32, u32), shared: &SharedError, refined: Option<Similarity>) -> Localization {
+fn found(
+    s: &Scored,
+    nfa: f64,
+    field: (u32, u32),
+    shared: &SharedError,
+    refined: Option<Similarity>,
+    rivals_ruled_out: usize,
+) -> Localization {
     let h = &s.hypothesis;
     let t = refined.unwrap_or(h.transform);
     let eye_points: Vec<[f64; 2]> = s.matches.iter().map(|&(e, _)| e).collect();
@@ -1041,6 +1139,7 @@ fn found(s: &Scored, nfa: f64, field: (u32, u32), shared: &SharedError, refined:
         matches: s.matches.clone(),
         center_sd_px: precision.map(|p| (p.at_sd * t.scale()).hypot(shared.center_px)),
         scale_sd: precision.map(|p| p.scale_sd.hypot(shared.scale)),
+        rivals_ruled_out,
     })
 }
 
@@ -1058,6 +1157,16 @@ const INLIER_SHIFTS: usize = 6;
 /// … each verified only when this fraction of the inliers' map points recur under it.
 const LATTICE_FLOOR: f64 = 0.25;
 const LATTICE_SCREEN: f64 = 0.4;
+
+/// Corner matches moved less than this (RMS, map px) by the edge refinement agree with it,
+/// whatever the corners' own fit.
+const AGREEMENT_FLOOR_PX: f64 = 0.05;
+
+/// Ruling out a rival pose: an eye feature counts as explained by a pose when a map point under
+/// it lies within this many inlier tolerances (generous to the rival) …
+const SETTLE_REACH: f64 = 2.0;
+/// … and the features only the rival explains must be likelier than this (log10) by accident.
+const RIVAL_ACCIDENT_LOG10: f64 = -2.0;
 
 /// Screened candidates with fewer hits than this fraction of the best one's are not verified.
 const SCREEN_FRACTION: f64 = 0.85;

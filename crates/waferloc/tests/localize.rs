@@ -268,3 +268,45 @@ fn a_view_of_a_block_the_map_repeats_is_never_found_at_one_copy() {
         }
     }
 }
+
+/// The same row of repeated blocks, but one copy also holds marks of its own: a view of that copy
+/// is found there, its neighbours ruled out by the corners only it explains; with settling off,
+/// the same view is ambiguous; and a view between copies without marks is still never found.
+#[test]
+fn a_copy_with_marks_of_its_own_is_found_and_its_twins_ruled_out() {
+    let (w, h, pitch) = (1000u32, 512u32, 200u32);
+    let mut px = vec![40f32; (w * h) as usize];
+    let fill = |px: &mut Vec<f32>, x0: u32, y0: u32, x1: u32, y1: u32| {
+        for y in y0..y1 {
+            for x in x0..x1 {
+                px[(y * w + x) as usize] = 200.0;
+            }
+        }
+    };
+    let mut next = lcg(0x9e37_79b9_7f4a_7c15);
+    for _ in 0..45 {
+        let (x0, y0) = (next(pitch - 30), next(h - 40));
+        let (x1, y1) = (x0 + 6 + next(24), y0 + 6 + next(34));
+        for copy in 0..w / pitch {
+            fill(&mut px, x0 + copy * pitch, y0, x1 + copy * pitch, y1);
+        }
+    }
+    // Four marks in the blank band below the row's middle copy, x 420–560.
+    for (i, y0) in [(0u32, 400u32), (1, 420), (2, 400), (3, 425)] {
+        let x0 = 420 + 36 * i;
+        fill(&mut px, x0, y0, x0 + 12 + 3 * i, y0 + 14 + 2 * i);
+    }
+    let image = GrayImage::new(w, h, px).unwrap();
+    let map = map_of_image(&image);
+    let eye = view_of(&image, 360, 200, 256);
+    let answer = Localizer::new(&map, LocalizerConfig::default()).unwrap().localize(&eye).unwrap();
+    let found = answer.found().unwrap_or_else(|| panic!("not found: {answer:?}"));
+    assert!(is_hit(&answer, [1.0, 0.0, 360.0, 200.0]), "{found:?}");
+    assert!(found.rivals_ruled_out > 0, "no rival to rule out: {found:?}");
+    let unsettled = LocalizerConfig { ambiguity_settle_log10: None, ..LocalizerConfig::default() };
+    let answer = Localizer::new(&map, unsettled).unwrap().localize(&eye).unwrap();
+    assert!(matches!(answer, Localization::Ambiguous { .. }), "settling off: {answer:?}");
+    let between =
+        Localizer::new(&map, LocalizerConfig::default()).unwrap().localize(&view_of(&image, 90, 40, 256)).unwrap();
+    assert!(between.found().is_none(), "a view without marks found at one copy: {between:?}");
+}
