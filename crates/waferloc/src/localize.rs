@@ -525,11 +525,10 @@ struct Scored {
     hypothesis: Hypothesis,
     center: [f64; 2],
     matches: Vec<([f64; 2], [f64; 2])>,
-    /// log10 chance of this pose by accident (measured rate, best tolerance), once computed:
-    /// `decide` runs after every basis and the best pose rarely changes.
-    chance_log10: Option<f64>,
-    /// The chance rate per map point behind `chance_log10` (measured or modelled, the larger).
-    chance_rate: f64,
+    /// log10 chance of this pose by accident (measured rate, best tolerance), and the chance
+    /// rate per map point behind it (measured or modelled, the larger), once computed: `decide`
+    /// runs after every basis and the best pose rarely changes.
+    chance: Option<(f64, f64)>,
     /// The lattice repeats of this pose that it does not outweigh, and how many it does, once
     /// computed.
     repeats: Option<(Vec<[f64; 4]>, usize)>,
@@ -805,8 +804,7 @@ impl<'m> Localizer<'m> {
             hypothesis: h,
             center,
             matches,
-            chance_log10: None,
-            chance_rate: 1.0,
+            chance: None,
             repeats: None,
             rival_chances: Vec::new(),
             edge_chance_log10: None,
@@ -948,10 +946,16 @@ impl<'m> Localizer<'m> {
     /// ([`LocalizerConfig::ambiguity_settle_log10`]; none when settling is off). `best`
     /// outweighs a rival when the eye features that only it explains (its inliers farther than
     /// `SETTLE_REACH` τ from every map point under the rival) are too many to be accidents of its
-    /// other map points at its chance rate, while those only the rival explains could be
-    /// accidents of the rival's own. The chances are kept with `best`: `decide` runs after every
-    /// basis, and the same rivals come back.
-    fn unsettled(&self, best: &mut Scored, rivals: &[&Hypothesis], eye: &EyeFeatures) -> (Vec<[f64; 4]>, usize) {
+    /// other map points at `chance_rate` per point (`best`'s own), while those only the rival
+    /// explains could be accidents of the rival's other map points at the same rate. The chances
+    /// are kept with `best`: `decide` runs after every basis, and the same rivals come back.
+    fn unsettled(
+        &self,
+        best: &mut Scored,
+        chance_rate: f64,
+        rivals: &[&Hypothesis],
+        eye: &EyeFeatures,
+    ) -> (Vec<[f64; 4]>, usize) {
         let Some(threshold) = self.config.ambiguity_settle_log10.filter(|_| !rivals.is_empty()) else {
             return (rivals.iter().map(|r| r.transform.to_array()).collect(), 0);
         };
@@ -965,8 +969,8 @@ impl<'m> Localizer<'m> {
         };
         let only = |h: &Hypothesis, other: &[bool]| h.inliers.iter().filter(|&&(e, _)| !other[e as usize]).count();
         // Trials: the map points of a pose less those on what both explain.
-        let p = best.chance_rate;
-        let chance = |h: &Hypothesis, k: usize| chance_log10(k, h.tested.saturating_sub(h.inliers.len() - k), p);
+        let chance =
+            |h: &Hypothesis, k: usize| chance_log10(k, h.tested.saturating_sub(h.inliers.len() - k), chance_rate);
         let mut near_best: Option<Vec<bool>> = None;
         let mut left = Vec::new();
         for rival in rivals {
@@ -1016,11 +1020,15 @@ impl<'m> Localizer<'m> {
                 .cmp(&a.hypothesis.inliers.len())
                 .then(a.hypothesis.chance_log10.total_cmp(&b.hypothesis.chance_log10))
         });
-        if scored[0].chance_log10.is_none() {
-            let (chance, rate) = self.chance_by_accident(&scored[0], eye);
-            (scored[0].chance_log10, scored[0].chance_rate) = (Some(chance), rate);
-        }
-        let mut best_nfa = budget + scored[0].chance_log10.unwrap_or(0.0);
+        let (chance, chance_rate) = match scored[0].chance {
+            Some(c) => c,
+            None => {
+                let c = self.chance_by_accident(&scored[0], eye);
+                scored[0].chance = Some(c);
+                c
+            }
+        };
+        let mut best_nfa = budget + chance;
         // Corners short of the threshold but well past chance: the edges may make up the rest.
         let rescue = cfg.edge_rescue_log10.is_some_and(|floor| best_nfa <= floor);
         if best_nfa > cfg.max_false_alarm_log10 && rescue {
@@ -1053,12 +1061,12 @@ impl<'m> Localizer<'m> {
             .filter(|s| s.hypothesis.inliers.len() as f64 >= cfg.ambiguity_ratio * best.hypothesis.inliers.len() as f64)
             .map(|s| &s.hypothesis)
             .collect();
-        let (rivals, mut ruled_out) = self.unsettled(best, &rivals, eye);
+        let (rivals, mut ruled_out) = self.unsettled(best, chance_rate, &rivals, eye);
         let repeats = if rivals.is_empty() {
             if scored[0].repeats.is_none() {
                 let repeats = self.repeats(&scored[0], eye);
                 let repeats: Vec<&Hypothesis> = repeats.iter().collect();
-                scored[0].repeats = Some(self.unsettled(&mut scored[0], &repeats, eye));
+                scored[0].repeats = Some(self.unsettled(&mut scored[0], chance_rate, &repeats, eye));
             }
             let (repeats, n) = scored[0].repeats.clone().unwrap_or_default();
             ruled_out += n;
