@@ -7,7 +7,7 @@ use criterion::{criterion_group, criterion_main, Criterion};
 
 mod features {
     use criterion::{black_box, BenchmarkId, Criterion};
-    use waferloc_features::{detect_corners, edge_samples, DetectorConfig, EdgeConfig, GrayImage};
+    use waferloc_features::{blur_sigma_px, detect_corners, edge_samples, DetectorConfig, EdgeConfig, GrayImage};
 
     pub fn bench(c: &mut Criterion) {
         let wafer = super::common::wafer((2048, 2048));
@@ -19,6 +19,9 @@ mod features {
             });
             group.bench_with_input(BenchmarkId::new("edge_samples", side), &img, |b, img| {
                 b.iter(|| edge_samples(black_box(img), &EdgeConfig::default()))
+            });
+            group.bench_with_input(BenchmarkId::new("blur_sigma", side), &img, |b, img| {
+                b.iter(|| blur_sigma_px(black_box(img)))
             });
         }
         group.finish();

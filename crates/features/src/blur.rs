@@ -38,13 +38,15 @@ pub fn blur_sigma_px(img: &GrayImage) -> Option<f32> {
     // Ridges of the inner gradient: maxima along x or y, 4 px from the border.
     let mut ridges: Vec<(f32, usize)> = Vec::new();
     for y in 4..h - 4 {
+        let (up, row, down) =
+            (&inner[(y - 1) * w..y * w], &inner[y * w..(y + 1) * w], &inner[(y + 1) * w..(y + 2) * w]);
+        let outer_row = &outer[y * w..(y + 1) * w];
         for x in 4..w - 4 {
-            let i = y * w + x;
-            let m = inner[i];
-            let across_x = m >= inner[i - 1] && m > inner[i + 1];
-            let across_y = m >= inner[i - w] && m > inner[i + w];
-            if m > 0.0 && (across_x || across_y) && outer[i] > 0.0 {
-                ridges.push((m, i));
+            let m = row[x];
+            let across_x = m >= row[x - 1] && m > row[x + 1];
+            let across_y = m >= up[x] && m > down[x];
+            if m > 0.0 && (across_x || across_y) && outer_row[x] > 0.0 {
+                ridges.push((m, y * w + x));
             }
         }
     }
@@ -74,10 +76,10 @@ pub fn blur_sigma_px(img: &GrayImage) -> Option<f32> {
 fn gradient2(smooth: &[f32], w: usize, h: usize) -> Vec<f32> {
     let mut m2 = vec![0f32; w * h];
     for y in 1..h - 1 {
-        for x in 1..w - 1 {
-            let i = y * w + x;
-            let (gx, gy) = (0.5 * (smooth[i + 1] - smooth[i - 1]), 0.5 * (smooth[i + w] - smooth[i - w]));
-            m2[i] = gx * gx + gy * gy;
+        let (up, row, down) = (&smooth[(y - 1) * w..y * w], &smooth[y * w..(y + 1) * w], &smooth[(y + 1) * w..]);
+        for (x, m) in m2[y * w + 1..(y + 1) * w - 1].iter_mut().enumerate() {
+            let (gx, gy) = (0.5 * (row[x + 2] - row[x]), 0.5 * (down[x + 1] - up[x + 1]));
+            *m = gx * gx + gy * gy;
         }
     }
     m2

@@ -114,23 +114,33 @@ impl Ridges {
         let mut gx = vec![0f32; w * h];
         let mut gy = vec![0f32; w * h];
         let mut m2 = vec![0f32; w * h];
-        for y in 1..h.saturating_sub(1) {
-            for x in 1..w - 1 {
-                let i = y * w + x;
-                gx[i] = smooth[i + 1] - smooth[i - 1];
-                gy[i] = smooth[i + w] - smooth[i - w];
-                m2[i] = gx[i] * gx[i] + gy[i] * gy[i];
+        // Row by row over slices of the rows above, at and below, so that the loops vectorise.
+        for y in (1..h.saturating_sub(1)).filter(|_| w >= 3) {
+            let (up, row, down) = (&smooth[(y - 1) * w..y * w], &smooth[y * w..(y + 1) * w], &smooth[(y + 1) * w..]);
+            let span = y * w + 1..(y + 1) * w - 1;
+            let (gxr, gyr, mr) = (&mut gx[span.clone()], &mut gy[span.clone()], &mut m2[span]);
+            for (x, ((gx, gy), m)) in gxr.iter_mut().zip(gyr.iter_mut()).zip(mr.iter_mut()).enumerate() {
+                *gx = row[x + 2] - row[x];
+                *gy = down[x + 1] - up[x + 1];
+                *m = *gx * *gx + *gy * *gy;
             }
         }
         let mut ridge2 = vec![0f32; w * h];
-        for y in 2..h.saturating_sub(2) {
+        for y in (2..h.saturating_sub(2)).filter(|_| w >= 5) {
+            let (up, row, down) = (&m2[(y - 1) * w..y * w], &m2[y * w..(y + 1) * w], &m2[(y + 1) * w..(y + 2) * w]);
+            let (gxr, gyr) = (&gx[y * w..(y + 1) * w], &gy[y * w..(y + 1) * w]);
+            let out = &mut ridge2[y * w..(y + 1) * w];
             for x in 2..w - 2 {
-                let i = y * w + x;
-                let (sx, sy) = step_across(gx[i], gy[i]);
-                let step = (sy * w as isize + sx) as usize;
-                let m = m2[i];
-                if m > 0.0 && m >= m2[i - step] && m > m2[i + step] {
-                    ridge2[i] = m;
+                // The neighbours before and after along the step across the edge.
+                let (before, after) = match step_across(gxr[x], gyr[x]) {
+                    (1, 0) => (row[x - 1], row[x + 1]),
+                    (0, 1) => (up[x], down[x]),
+                    (1, 1) => (up[x - 1], down[x + 1]),
+                    _ => (up[x + 1], down[x - 1]),
+                };
+                let m = row[x];
+                if m > 0.0 && m >= before && m > after {
+                    out[x] = m;
                 }
             }
         }

@@ -149,23 +149,51 @@ pub(crate) fn flat_level(values: &[f32]) -> f32 {
     *sample.select_nth_unstable_by(k, f32::total_cmp).1
 }
 
-/// Mean over a `(2r+1)²` box, clamped at the borders, via a summed-area table.
+/// Mean over a `(2r+1)²` box, clamped at the borders: each row's window sums (from its running
+/// sum), then a running sum of those down each column, in f64.
+///
+/// # Runtime
+/// O(w·h) whatever `r`; the passes run along rows, so that they vectorise.
 pub(crate) fn box_mean(src: &[f32], w: usize, h: usize, r: usize) -> Vec<f32> {
-    let mut sat = vec![0f64; (w + 1) * (h + 1)];
-    for y in 0..h {
+    let span = |i: usize, n: usize| (i.saturating_sub(r), (i + r + 1).min(n));
+    // Where the window along a row is whole: one run; the borders apart.
+    let (inner_start, inner_end) = if w > 2 * r { (r, w - r) } else { (w, w) };
+    let mut rows = vec![0f64; w * h];
+    let mut prefix = vec![0f64; w + 1];
+    for (row, sums) in src.chunks_exact(w).zip(rows.chunks_exact_mut(w)) {
         let mut run = 0f64;
-        for x in 0..w {
-            run += src[y * w + x] as f64;
-            sat[(y + 1) * (w + 1) + x + 1] = sat[y * (w + 1) + x + 1] + run;
+        for (p, &v) in prefix[1..].iter_mut().zip(row) {
+            run += v as f64;
+            *p = run;
+        }
+        if inner_end > inner_start {
+            for ((o, hi), lo) in sums[inner_start..inner_end].iter_mut().zip(&prefix[2 * r + 1..]).zip(&prefix) {
+                *o = hi - lo;
+            }
+        }
+        for x in (0..inner_start).chain(inner_end..w) {
+            let (x0, x1) = span(x, w);
+            sums[x] = prefix[x1] - prefix[x0];
         }
     }
+    let per_column: Vec<f64> = (0..w).map(|x| span(x, w)).map(|(x0, x1)| 1.0 / (x1 - x0) as f64).collect();
+    // The window's sum down each column: rows [y − r, y + r] within the plane.
+    let mut column = vec![0f64; w];
+    for sums in rows.chunks_exact(w).take(r.min(h)) {
+        column.iter_mut().zip(sums).for_each(|(c, v)| *c += v);
+    }
     let mut out = vec![0f32; w * h];
-    for y in 0..h {
-        let (y0, y1) = (y.saturating_sub(r), (y + r + 1).min(h));
-        for x in 0..w {
-            let (x0, x1) = (x.saturating_sub(r), (x + r + 1).min(w));
-            let s = sat[y1 * (w + 1) + x1] - sat[y0 * (w + 1) + x1] - sat[y1 * (w + 1) + x0] + sat[y0 * (w + 1) + x0];
-            out[y * w + x] = (s / ((x1 - x0) * (y1 - y0)) as f64) as f32;
+    for (y, line) in out.chunks_exact_mut(w).enumerate() {
+        if y + r < h {
+            column.iter_mut().zip(&rows[(y + r) * w..(y + r + 1) * w]).for_each(|(c, v)| *c += v);
+        }
+        if y > r {
+            column.iter_mut().zip(&rows[(y - r - 1) * w..(y - r) * w]).for_each(|(c, v)| *c -= v);
+        }
+        let (y0, y1) = span(y, h);
+        let per_row = 1.0 / (y1 - y0) as f64;
+        for ((o, c), k) in line.iter_mut().zip(&column).zip(&per_column) {
+            *o = (c * per_row * k) as f32;
         }
     }
     out
@@ -191,13 +219,25 @@ mod tests {
     }
 
     #[test]
-    fn box_mean_matches_brute_force() {
-        let (w, h) = (7, 5);
-        let src: Vec<f32> = (0..w * h).map(|i| (i * 7 % 11) as f32).collect();
-        let m = box_mean(&src, w, h, 1);
-        let (x, y) = (3, 2);
-        let brute: f32 =
-            (1..4).flat_map(|yy| (2..5).map(move |xx| (xx, yy))).map(|(xx, yy)| src[yy * w + xx]).sum::<f32>() / 9.0;
-        assert!((m[y * w + x] - brute).abs() < 1e-5);
+    fn box_mean_matches_brute_force_everywhere() {
+        let (w, h) = (9, 6);
+        let src: Vec<f32> = (0..w * h).map(|i| (i * 7 % 11) as f32 - 4.5).collect();
+        for r in [0, 1, 2, 5, 12] {
+            let m = box_mean(&src, w, h, r);
+            for y in 0..h {
+                for x in 0..w {
+                    let (ys, xs) = (y.saturating_sub(r)..(y + r + 1).min(h), x.saturating_sub(r)..(x + r + 1).min(w));
+                    let n = (ys.len() * xs.len()) as f32;
+                    let sum: f32 =
+                        ys.flat_map(|yy| xs.clone().map(move |xx| (xx, yy))).map(|(xx, yy)| src[yy * w + xx]).sum();
+                    assert!(
+                        (m[y * w + x] - sum / n).abs() < 1e-5,
+                        "r {r} at ({x}, {y}): {} against {}",
+                        m[y * w + x],
+                        sum / n
+                    );
+                }
+            }
+        }
     }
 }
