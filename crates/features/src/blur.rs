@@ -2,6 +2,7 @@
 //! thin lines and narrow gaps, and an unsharp mask by its own blur gives some of them back.
 
 use crate::image::{gaussian_kernel, separable_blur, GrayImage};
+use crate::plane::Plane;
 
 /// The two smoothings the estimate compares, px.
 const INNER_PX: f32 = 1.0;
@@ -73,8 +74,8 @@ pub fn blur_sigma_px(img: &GrayImage) -> Option<f32> {
 }
 
 /// Squared central-difference gradient magnitude, zero on the border.
-fn gradient2(smooth: &[f32], w: usize, h: usize) -> Vec<f32> {
-    let mut m2 = vec![0f32; w * h];
+fn gradient2(smooth: &[f32], w: usize, h: usize) -> Plane {
+    let mut m2 = Plane::zeroed(w * h);
     for y in 1..h - 1 {
         let (up, row, down) = (&smooth[(y - 1) * w..y * w], &smooth[y * w..(y + 1) * w], &smooth[(y + 1) * w..]);
         for (x, m) in m2[y * w + 1..(y + 1) * w - 1].iter_mut().enumerate() {
@@ -121,7 +122,7 @@ mod tests {
                 }
             }
         }
-        let px = if sigma > 0.0 { separable_blur(&px, w, h, &gaussian_kernel(sigma)) } else { px };
+        let px = if sigma > 0.0 { separable_blur(&px, w, h, &gaussian_kernel(sigma)).to_vec() } else { px };
         GrayImage::new(w as u32, h as u32, px).unwrap()
     }
 

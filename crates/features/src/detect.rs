@@ -4,6 +4,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::image::{box_mean, flat_level, gaussian_kernel, separable_blur, GrayImage};
+use crate::plane::Plane;
 use crate::FeatureError;
 
 /// A corner feature. Plain data.
@@ -137,19 +138,19 @@ impl DetectorConfig {
 struct Fields {
     w: usize,
     h: usize,
-    gx: Vec<f32>,
-    gy: Vec<f32>,
-    response: Vec<f32>,
+    gx: Plane,
+    gy: Plane,
+    response: Plane,
     /// Box means of |g|²·(cos 4φ, sin 4φ): the local grid orientation.
-    orient_c: Vec<f32>,
-    orient_s: Vec<f32>,
+    orient_c: Plane,
+    orient_s: Plane,
 }
 
 fn fields(img: &GrayImage, cfg: &DetectorConfig) -> Fields {
     let (w, h) = (img.width() as usize, img.height() as usize);
     let smooth = separable_blur(img.pixels(), w, h, &gaussian_kernel(cfg.derivative_sigma_px));
-    let mut gx = vec![0f32; w * h];
-    let mut gy = vec![0f32; w * h];
+    let mut gx = Plane::zeroed(w * h);
+    let mut gy = Plane::zeroed(w * h);
     for y in 0..h {
         let (ym, yp) = (y.saturating_sub(1), (y + 1).min(h - 1));
         for x in 0..w {
@@ -159,10 +160,10 @@ fn fields(img: &GrayImage, cfg: &DetectorConfig) -> Fields {
         }
     }
     let kernel = gaussian_kernel(cfg.integration_sigma_px);
-    let sxx = separable_blur(&gx.iter().map(|g| g * g).collect::<Vec<_>>(), w, h, &kernel);
-    let syy = separable_blur(&gy.iter().map(|g| g * g).collect::<Vec<_>>(), w, h, &kernel);
-    let sxy = separable_blur(&gx.iter().zip(&gy).map(|(a, b)| a * b).collect::<Vec<_>>(), w, h, &kernel);
-    let trace: Vec<f32> = sxx.iter().zip(&syy).map(|(a, b)| a + b).collect();
+    let sxx = separable_blur(&gx.iter().map(|g| g * g).collect::<Plane>(), w, h, &kernel);
+    let syy = separable_blur(&gy.iter().map(|g| g * g).collect::<Plane>(), w, h, &kernel);
+    let sxy = separable_blur(&gx.iter().zip(gy.iter()).map(|(a, b)| a * b).collect::<Plane>(), w, h, &kernel);
+    let trace: Plane = sxx.iter().zip(syy.iter()).map(|(a, b)| a + b).collect();
     // The noise floor: a low percentile of the gradient energy is what flat areas show.
     let floor = cfg.noise_floor_factor * flat_level(&trace) + 1e-12;
     let local = box_mean(&trace, w, h, cfg.normalization_radius_px as usize);
@@ -173,15 +174,12 @@ fn fields(img: &GrayImage, cfg: &DetectorConfig) -> Fields {
             lmin / (local[i] + floor)
         })
         .collect();
-    let (c4, s4): (Vec<f32>, Vec<f32>) = gx
-        .iter()
-        .zip(&gy)
-        .map(|(&x, &y)| {
-            let (re2, im2) = (x * x - y * y, 2.0 * x * y);
-            let n = (x * x + y * y).max(1e-20);
-            ((re2 * re2 - im2 * im2) / n, 2.0 * re2 * im2 / n)
-        })
-        .unzip();
+    let (mut c4, mut s4) = (Plane::zeroed(w * h), Plane::zeroed(w * h));
+    for (((c, s), &x), &y) in c4.iter_mut().zip(s4.iter_mut()).zip(gx.iter()).zip(gy.iter()) {
+        let (re2, im2) = (x * x - y * y, 2.0 * x * y);
+        let n = (x * x + y * y).max(1e-20);
+        (*c, *s) = ((re2 * re2 - im2 * im2) / n, 2.0 * re2 * im2 / n);
+    }
     let r = cfg.orientation_radius_px as usize;
     let (orient_c, orient_s) = (box_mean(&c4, w, h, r), box_mean(&s4, w, h, r));
     Fields { w, h, gx, gy, response, orient_c, orient_s }

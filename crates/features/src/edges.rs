@@ -21,6 +21,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::image::{flat_level, gaussian_kernel, separable_blur, GrayImage};
+use crate::plane::Plane;
 use crate::FeatureError;
 
 /// Directions of the raster, over 180°.
@@ -81,12 +82,12 @@ pub struct EdgeSample {
 /// the border.
 struct Ridges {
     width: usize,
-    gx: Vec<f32>,
-    gy: Vec<f32>,
+    gx: Plane,
+    gy: Plane,
     /// Squared magnitude everywhere.
-    m2: Vec<f32>,
+    m2: Plane,
     /// Squared magnitude on the ridges, zero elsewhere.
-    ridge2: Vec<f32>,
+    ridge2: Plane,
 }
 
 /// The step, in pixels along x and y, from a pixel with gradient `(gx, gy)` to its neighbour
@@ -111,9 +112,9 @@ impl Ridges {
     fn new(img: &GrayImage, sigma: f32) -> Self {
         let (w, h) = (img.width() as usize, img.height() as usize);
         let smooth = separable_blur(img.pixels(), w, h, &gaussian_kernel(sigma));
-        let mut gx = vec![0f32; w * h];
-        let mut gy = vec![0f32; w * h];
-        let mut m2 = vec![0f32; w * h];
+        let mut gx = Plane::zeroed(w * h);
+        let mut gy = Plane::zeroed(w * h);
+        let mut m2 = Plane::zeroed(w * h);
         // Row by row over slices of the rows above, at and below, so that the loops vectorise.
         for y in (1..h.saturating_sub(1)).filter(|_| w >= 3) {
             let (up, row, down) = (&smooth[(y - 1) * w..y * w], &smooth[y * w..(y + 1) * w], &smooth[(y + 1) * w..]);
@@ -125,7 +126,7 @@ impl Ridges {
                 *m = *gx * *gx + *gy * *gy;
             }
         }
-        let mut ridge2 = vec![0f32; w * h];
+        let mut ridge2 = Plane::zeroed(w * h);
         for y in (2..h.saturating_sub(2)).filter(|_| w >= 5) {
             let (up, row, down) = (&m2[(y - 1) * w..y * w], &m2[y * w..(y + 1) * w], &m2[(y + 1) * w..(y + 2) * w]);
             let (gxr, gyr) = (&gx[y * w..(y + 1) * w], &gy[y * w..(y + 1) * w]);

@@ -1,5 +1,6 @@
 //! The grey image the detector reads, and the separable Gaussian filter it is built on.
 
+use crate::plane::Plane;
 use crate::FeatureError;
 
 /// A single-channel image of finite `f32` values, row major. Pixel `(x, y)` is centred at the
@@ -103,9 +104,9 @@ pub(crate) fn gaussian_kernel(sigma: f32) -> Vec<f32> {
 ///
 /// # Runtime
 /// O(w·h·|kernel|); both passes run along rows, tap by tap, so that they vectorise.
-pub(crate) fn separable_blur(src: &[f32], w: usize, h: usize, kernel: &[f32]) -> Vec<f32> {
+pub(crate) fn separable_blur(src: &[f32], w: usize, h: usize, kernel: &[f32]) -> Plane {
     let r = kernel.len() / 2;
-    let mut tmp = vec![0f32; w * h];
+    let mut tmp = Plane::zeroed(w * h);
     let mut padded = vec![0f32; w + 2 * r];
     for y in 0..h {
         let row = &src[y * w..(y + 1) * w];
@@ -123,7 +124,7 @@ pub(crate) fn separable_blur(src: &[f32], w: usize, h: usize, kernel: &[f32]) ->
             }
         }
     }
-    let mut dst = vec![0f32; w * h];
+    let mut dst = Plane::zeroed(w * h);
     for y in 0..h {
         let out = &mut dst[y * w..(y + 1) * w];
         for (k, &kv) in kernel.iter().enumerate() {
@@ -149,20 +150,24 @@ pub(crate) fn flat_level(values: &[f32]) -> f32 {
     *sample.select_nth_unstable_by(k, f32::total_cmp).1
 }
 
-/// Mean over a `(2r+1)²` box, clamped at the borders: each row's window sums (from its running
-/// sum), then a running sum of those down each column, in f64.
+/// Mean over a `(2r+1)²` box, clamped at the borders: a running sum down each column of the
+/// rows' window sums (each from the row's running sum), in f64. A row's sums are kept from when
+/// the window reaches it until it leaves: `2r + 2` rows at a time, not the whole plane.
 ///
 /// # Runtime
 /// O(w·h) whatever `r`; the passes run along rows, so that they vectorise.
-pub(crate) fn box_mean(src: &[f32], w: usize, h: usize, r: usize) -> Vec<f32> {
+pub(crate) fn box_mean(src: &[f32], w: usize, h: usize, r: usize) -> Plane {
     let span = |i: usize, n: usize| (i.saturating_sub(r), (i + r + 1).min(n));
     // Where the window along a row is whole: one run; the borders apart.
     let (inner_start, inner_end) = if w > 2 * r { (r, w - r) } else { (w, w) };
-    let mut rows = vec![0f64; w * h];
     let mut prefix = vec![0f64; w + 1];
-    for (row, sums) in src.chunks_exact(w).zip(rows.chunks_exact_mut(w)) {
+    let kept = (2 * r + 2).min(h.max(1));
+    let mut rows = vec![0f64; kept * w];
+    // Row `y`'s window sums, into its place among the rows kept.
+    let mut add_row = |y: usize, rows: &mut [f64]| {
+        let sums = &mut rows[y % kept * w..][..w];
         let mut run = 0f64;
-        for (p, &v) in prefix[1..].iter_mut().zip(row) {
+        for (p, &v) in prefix[1..].iter_mut().zip(&src[y * w..(y + 1) * w]) {
             run += v as f64;
             *p = run;
         }
@@ -175,20 +180,23 @@ pub(crate) fn box_mean(src: &[f32], w: usize, h: usize, r: usize) -> Vec<f32> {
             let (x0, x1) = span(x, w);
             sums[x] = prefix[x1] - prefix[x0];
         }
-    }
+    };
+    let row = |y: usize| y % kept * w..(y % kept + 1) * w;
     let per_column: Vec<f64> = (0..w).map(|x| span(x, w)).map(|(x0, x1)| 1.0 / (x1 - x0) as f64).collect();
     // The window's sum down each column: rows [y − r, y + r] within the plane.
     let mut column = vec![0f64; w];
-    for sums in rows.chunks_exact(w).take(r.min(h)) {
-        column.iter_mut().zip(sums).for_each(|(c, v)| *c += v);
+    for y in 0..r.min(h) {
+        add_row(y, &mut rows);
+        column.iter_mut().zip(&rows[row(y)]).for_each(|(c, v)| *c += v);
     }
-    let mut out = vec![0f32; w * h];
+    let mut out = Plane::zeroed(w * h);
     for (y, line) in out.chunks_exact_mut(w).enumerate() {
         if y + r < h {
-            column.iter_mut().zip(&rows[(y + r) * w..(y + r + 1) * w]).for_each(|(c, v)| *c += v);
+            add_row(y + r, &mut rows);
+            column.iter_mut().zip(&rows[row(y + r)]).for_each(|(c, v)| *c += v);
         }
         if y > r {
-            column.iter_mut().zip(&rows[(y - r - 1) * w..(y - r) * w]).for_each(|(c, v)| *c -= v);
+            column.iter_mut().zip(&rows[row(y - r - 1)]).for_each(|(c, v)| *c -= v);
         }
         let (y0, y1) = span(y, h);
         let per_row = 1.0 / (y1 - y0) as f64;
@@ -209,7 +217,7 @@ mod tests {
         let flat = vec![3.0f32; w * h];
         let k = gaussian_kernel(1.5);
         assert!((k.iter().sum::<f32>() - 1.0).abs() < 1e-6);
-        for v in separable_blur(&flat, w, h, &k) {
+        for &v in separable_blur(&flat, w, h, &k).iter() {
             assert!((v - 3.0).abs() < 1e-5);
         }
         let mut spike = vec![0f32; w * h];

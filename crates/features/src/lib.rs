@@ -14,7 +14,8 @@
 //!
 //! Invariants:
 //! - Pixel centres are at integer coordinates, x right, y down (BRIEF §3).
-//! - The output depends only on the image and the config: no randomness, no I/O, no globals.
+//! - The output depends only on the image and the config: no randomness, no I/O, no globals
+//!   (each thread's pool of scratch planes saves allocations and holds no results).
 //! - Inverting the image (`v → c − v`) or scaling its grey levels leaves the corners unchanged.
 //!
 //! What does not belong here: anything that knows about maps, bases or hashing.
@@ -23,6 +24,7 @@ mod blur;
 mod detect;
 mod edges;
 mod image;
+mod plane;
 mod tiled;
 
 pub use blur::{blur_sigma_px, unsharp_mask};
