@@ -157,15 +157,19 @@ pub(crate) fn flat_level(values: &[f32]) -> f32 {
 /// # Runtime
 /// O(w·h) whatever `r`; the passes run along rows, so that they vectorise.
 pub(crate) fn box_mean(src: &[f32], w: usize, h: usize, r: usize) -> Plane {
+    if w == 0 || h == 0 {
+        return Plane::zeroed(0);
+    }
     let span = |i: usize, n: usize| (i.saturating_sub(r), (i + r + 1).min(n));
     // Where the window along a row is whole: one run; the borders apart.
     let (inner_start, inner_end) = if w > 2 * r { (r, w - r) } else { (w, w) };
     let mut prefix = vec![0f64; w + 1];
-    let kept = (2 * r + 2).min(h.max(1));
+    let kept = (2 * r + 2).min(h);
     let mut rows = vec![0f64; kept * w];
+    let row = |y: usize| y % kept * w..(y % kept + 1) * w;
     // Row `y`'s window sums, into its place among the rows kept.
     let mut add_row = |y: usize, rows: &mut [f64]| {
-        let sums = &mut rows[y % kept * w..][..w];
+        let sums = &mut rows[row(y)];
         let mut run = 0f64;
         for (p, &v) in prefix[1..].iter_mut().zip(&src[y * w..(y + 1) * w]) {
             run += v as f64;
@@ -181,7 +185,6 @@ pub(crate) fn box_mean(src: &[f32], w: usize, h: usize, r: usize) -> Plane {
             sums[x] = prefix[x1] - prefix[x0];
         }
     };
-    let row = |y: usize| y % kept * w..(y % kept + 1) * w;
     let per_column: Vec<f64> = (0..w).map(|x| span(x, w)).map(|(x0, x1)| 1.0 / (x1 - x0) as f64).collect();
     // The window's sum down each column: rows [y − r, y + r] within the plane.
     let mut column = vec![0f64; w];
@@ -224,6 +227,12 @@ mod tests {
         spike[10 * w + 11] = 1.0;
         let total: f32 = separable_blur(&spike, w, h, &k).iter().sum();
         assert!((total - 1.0).abs() < 1e-4);
+    }
+
+    #[test]
+    fn box_mean_of_an_empty_plane_is_empty() {
+        assert!(box_mean(&[], 0, 5, 2).is_empty());
+        assert!(box_mean(&[], 4, 0, 2).is_empty());
     }
 
     #[test]
