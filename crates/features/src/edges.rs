@@ -132,13 +132,11 @@ impl Ridges {
             let (gxr, gyr) = (&gx[y * w..(y + 1) * w], &gy[y * w..(y + 1) * w]);
             let out = &mut ridge2[y * w..(y + 1) * w];
             for x in 2..w - 2 {
-                // The neighbours before and after along the step across the edge.
-                let (before, after) = match step_across(gxr[x], gyr[x]) {
-                    (1, 0) => (row[x - 1], row[x + 1]),
-                    (0, 1) => (up[x], down[x]),
-                    (1, 1) => (up[x - 1], down[x + 1]),
-                    _ => (up[x + 1], down[x - 1]),
-                };
+                // The neighbours before and after along the step across the edge: in this row
+                // when the step runs along it, else in the rows above and below.
+                let (sx, sy) = step_across(gxr[x], gyr[x]);
+                let (before_row, after_row) = if sy == 0 { (row, row) } else { (up, down) };
+                let (before, after) = (before_row[x.wrapping_add_signed(-sx)], after_row[x.wrapping_add_signed(sx)]);
                 let m = row[x];
                 if m > 0.0 && m >= before && m > after {
                     out[x] = m;

@@ -21,7 +21,7 @@ thread_local! {
 }
 
 /// A buffer of `f32` that returns to its thread's pool when dropped.
-#[derive(Debug, Default)]
+#[derive(Debug)]
 pub(crate) struct Plane(Vec<f32>);
 
 impl Plane {
