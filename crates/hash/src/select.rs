@@ -1,6 +1,6 @@
 //! Choosing the eye-point's bases.
 
-use waferloc_features::Corner;
+use waferloc_features::{wrap_quarter, Corner};
 
 use crate::index::{HashIndex, VoteConfig};
 
@@ -33,6 +33,13 @@ const DIAGONAL_MARGIN_DEG: f64 = 3.0;
 /// [`IndexConfig::served_share`]: crate::IndexConfig::served_share
 const MIN_SERVED_SHARE: f64 = 0.5;
 
+/// A corner is on the eye-point's grid when its orientation lies this close to the most common
+/// orientation of the eye's L-corners ([`grid_orientation`]), degrees: a layout's edges all run
+/// along one grid (an eye corner on a map corner has its local orientation within 6° of the
+/// true grid 92 % of the time, within 10° 96 %), while a particle's rectangle lies at its own
+/// angle (`docs/BENCHMARKS.md`, "Bases on the eye-point's grid").
+const GRID_AGREEMENT_DEG: f32 = 8.0;
+
 /// Picks up to `n` bases among the eye-point's corners for voting, best first.
 ///
 /// A basis qualifies when its length maps into the stored range at every scale the index serves
@@ -42,7 +49,9 @@ const MIN_SERVED_SHARE: f64 = 0.5;
 /// pairs among the 80 strongest such corners after the top tenth are taken in order of their
 /// strength ranks, one per cell of a 3 × 3 grid over the field per round, each corner in one
 /// basis until such pairs run out and then in up to [`MAX_BASES_PER_CORNER`]: one bad corner
-/// spoils few bases, and one bad area few.
+/// spoils few bases, and one bad area few. Pairs whose corners both lie on the eye-point's grid
+/// (within [`GRID_AGREEMENT_DEG`] of the most common orientation of those 80) come before the
+/// other pairs of their length tier.
 pub fn select_bases(
     index: &HashIndex,
     eye: &[Corner],
@@ -51,8 +60,8 @@ pub fn select_bases(
     vote: &VoteConfig,
 ) -> Vec<(usize, usize)> {
     let config = index.config();
-    // Eye lengths stored at every served scale (tier 0) and at `MIN_SERVED_SHARE` of them
-    // (tier 1), each with 1 % to spare.
+    // Eye lengths stored at every served scale and at `MIN_SERVED_SHARE` of them, each with 1 %
+    // to spare.
     let band = |share: f64| config.eye_basis_range_at(share).map(|[lo, hi]| [lo / 0.99, hi / 1.01]);
     let (Some(full), Some(part)) = (band(1.0), band(MIN_SERVED_SHARE)) else { return Vec::new() };
     let within = |[lo, hi]: [f64; 2], l: f64| l >= lo && l <= hi;
@@ -70,9 +79,14 @@ pub fn select_bases(
     // Only L-corners, whose map counterparts the index holds bases of.
     order.retain(|&i| config.basis_corner(&eye[i], DIAGONAL_MARGIN_DEG));
     order.truncate(80);
+    // A layout's edges all run along one grid; particles lie at any angle. Pairs of corners on
+    // the grid of most of the eye-point's L-corners come first.
+    let grid = grid_orientation(&order.iter().map(|&i| eye[i].orientation).collect::<Vec<_>>());
+    let on_grid = |i: usize| wrap_quarter(eye[i].orientation - grid).abs() <= GRID_AGREEMENT_DEG.to_radians();
     let (w, h) = (field.0 as f64, field.1 as f64);
     let keep_in = 0.6 * config.neighbourhood;
-    // (tier, rank sum, cell, i, j).
+    // (tier, rank sum, cell, i, j); the tier is 0 for pairs stored at every scale, 2 for those
+    // stored at part of them, plus 1 when either corner is off the grid.
     let mut pairs: Vec<(u8, usize, usize, usize, usize)> = Vec::new();
     for (ri, &i) in order.iter().enumerate() {
         for (rj, &j) in order.iter().enumerate().skip(ri + 1) {
@@ -81,10 +95,10 @@ pub fn select_bases(
             let tier = if within(full, l) {
                 0
             } else if within(part, l) {
-                1
+                2
             } else {
                 continue;
-            };
+            } + !(on_grid(i) && on_grid(j)) as u8;
             let (mx, my) = (((a.x + b.x) / 2.0) as f64, ((a.y + b.y) / 2.0) as f64);
             let m = keep_in * l;
             if mx < m || my < m || mx > w - 1.0 - m || my > h - 1.0 - m {
@@ -106,7 +120,7 @@ pub fn select_bases(
     let mut uses = vec![0u8; eye.len()];
     let mut taken = vec![false; pairs.len()];
     let mut out = Vec::new();
-    for tier in 0..2u8 {
+    for tier in 0..4u8 {
         let mut limit = 1u8;
         while out.len() < n {
             let mut cell_done = [false; SPREAD * SPREAD];
@@ -133,6 +147,27 @@ pub fn select_bases(
         }
     }
     out
+}
+
+/// The most common orientation (mod 90°) of `orientations` (radians in `[-π/4, π/4)`, as
+/// [`Corner::orientation`]), radians: the mean of those in the 5° window (five 1° bins, wrapping
+/// round) that holds the most, the lowest such window on a tie; 0 for none.
+fn grid_orientation(orientations: &[f32]) -> f32 {
+    let mut bins = [0u32; 90];
+    for o in orientations {
+        let b = (o.to_degrees() + 45.0).floor() as i64;
+        bins[b.rem_euclid(90) as usize] += 1;
+    }
+    // Window `b` holds bins b − 2 ..= b + 2.
+    let window = |b: usize| (88..93).map(|o| bins[(b + o) % 90]).sum::<u32>();
+    let best = (0..90).max_by_key(|&b| (window(b), std::cmp::Reverse(b))).unwrap_or(0);
+    let centre = (best as f32 - 44.5).to_radians();
+    let half = 2.5f32.to_radians();
+    let inside: Vec<f32> = orientations.iter().map(|&o| wrap_quarter(o - centre)).filter(|d| d.abs() <= half).collect();
+    if inside.is_empty() {
+        return 0.0;
+    }
+    wrap_quarter(centre + inside.iter().sum::<f32>() / inside.len() as f32)
 }
 
 #[cfg(test)]
@@ -171,6 +206,39 @@ mod tests {
         for (i, j) in bases {
             assert!(i % 2 == 0 && j % 2 == 0, "basis ({i}, {j}) uses a corner at an odd angle");
         }
+    }
+
+    #[test]
+    fn bases_come_from_corners_on_the_eye_points_grid_before_stronger_ones_off_it() {
+        // Two thirds of the L-corners on a grid turned by 0.2 rad, the other third, all stronger,
+        // on the eye's own axes (a particle's rectangle).
+        let mut corners = field_of_corners(|_| true);
+        for (k, c) in corners.iter_mut().enumerate().filter(|(k, _)| k % 3 == 0) {
+            c.orientation = 0.0;
+            c.bisector = std::f32::consts::FRAC_PI_4 + (k / 2 % 4) as f32 * std::f32::consts::FRAC_PI_2;
+            c.bisector -= if c.bisector > std::f32::consts::PI { std::f32::consts::TAU } else { 0.0 };
+            c.strength += 1.0;
+        }
+        assert!((grid_orientation(&corners.iter().map(|c| c.orientation).collect::<Vec<_>>()) - 0.2).abs() < 1e-4);
+        let index = HashIndex::build(&corners, 256.0, 256.0, IndexConfig::default()).unwrap();
+        let bases = select_bases(&index, &corners, (256, 256), 8, &VoteConfig::default());
+        assert!(bases.len() >= 4, "only {} bases", bases.len());
+        for (i, j) in bases {
+            assert!(i % 3 != 0 && j % 3 != 0, "basis ({i}, {j}) uses a corner off the eye's grid");
+        }
+    }
+
+    #[test]
+    fn the_grid_orientation_is_the_densest_window_and_wraps_round_the_quarter_turn() {
+        let deg = |d: f32| d.to_radians();
+        // Either side of −45° / 45°, which are the same orientation mod 90°: the mean is −45°.
+        let near_wrap = [-44.0, -44.5, 44.5, 44.0, 10.0].map(deg);
+        let g = grid_orientation(&near_wrap).to_degrees();
+        assert!(g.abs() > 44.9, "{g}");
+        // The densest window's mean, whatever lies elsewhere.
+        let spread = [3.1, 2.4, 3.9, 3.0, -20.0, -20.5, 30.0].map(deg);
+        assert!((grid_orientation(&spread).to_degrees() - 3.1).abs() < 1e-3);
+        assert_eq!(grid_orientation(&[]), 0.0);
     }
 
     #[test]

@@ -1157,8 +1157,9 @@ const PRIOR_SLACK_DEG: f64 = 3.0;
 const PRIOR_SLACK_SCALE: f64 = 0.04;
 
 /// Lattice shifts: the most frequent displacements between all map points under the best pose
-/// tried, at most …
-const FIELD_SHIFTS: usize = 3;
+/// tried, at most (six: a grating's pitch can rank below the first three beside the logic
+/// around it, `docs/BENCHMARKS.md`, "Bases on the eye-point's grid") …
+const FIELD_SHIFTS: usize = 6;
 /// … each shared by at least this fraction as many point pairs as the best pose has inliers; and
 /// of the displacements from its inliers' map points to the map around them, at most …
 const INLIER_SHIFTS: usize = 6;
