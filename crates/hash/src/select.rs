@@ -82,7 +82,10 @@ pub fn select_bases(
     // A layout's edges all run along one grid; particles lie at any angle. Pairs of corners on
     // the grid of most of the eye-point's L-corners come first.
     let grid = grid_orientation(&order.iter().map(|&i| eye[i].orientation).collect::<Vec<_>>());
-    let on_grid = |i: usize| wrap_quarter(eye[i].orientation - grid).abs() <= GRID_AGREEMENT_DEG.to_radians();
+    let on_grid: Vec<bool> = order
+        .iter()
+        .map(|&i| wrap_quarter(eye[i].orientation - grid).abs() <= GRID_AGREEMENT_DEG.to_radians())
+        .collect();
     let (w, h) = (field.0 as f64, field.1 as f64);
     let keep_in = 0.6 * config.neighbourhood;
     // (tier, rank sum, cell, i, j); the tier is 0 for pairs stored at every scale, 2 for those
@@ -98,7 +101,7 @@ pub fn select_bases(
                 2
             } else {
                 continue;
-            } + !(on_grid(i) && on_grid(j)) as u8;
+            } + !(on_grid[ri] && on_grid[rj]) as u8;
             let (mx, my) = (((a.x + b.x) / 2.0) as f64, ((a.y + b.y) / 2.0) as f64);
             let m = keep_in * l;
             if mx < m || my < m || mx > w - 1.0 - m || my > h - 1.0 - m {
