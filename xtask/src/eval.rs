@@ -337,10 +337,19 @@ pub fn run(root: &Path, opts: &EvalOptions) -> Result<()> {
     // Time per eye-point, single-threaded, features to decision.
     let timing = timing_pass(&wafer, &localizer, opts.timing_eyes)?;
 
+    // What the eye-points' variation was, as the flag that asks for it and in words.
+    let names: Vec<&str> = opts.variation.enabled.iter().map(|k| k.name()).collect();
+    let (variation_flag, variation_text) = if opts.variation == VariationConfig::full() {
+        (String::new(), "full variation mix".to_string())
+    } else if names.is_empty() {
+        (" --variation none".to_string(), "no variation".to_string())
+    } else {
+        (format!(" --variation {}", names.join(",")), format!("only {}", names.join(", ")))
+    };
     let mut md = String::new();
     md.push_str(&format!(
-        "# waferloc evaluation\n\nCommand: `cargo xtask eval --seed {} --eyes {}{}` ({}). Map {} × {} px, {} eye-points (full variation mix, {:.0} % off the map), default {} bases.\n\n",
-        opts.seed, opts.eyes, [("--screen", opts.screen), ("--pool", opts.pool)].iter().filter(|(_, v)| *v > 0).map(|(f, v)| format!(" {f} {v}")).collect::<String>(), report::today(), opts.map_size.0, opts.map_size.1, opts.eyes, 100.0 * synth.negative_fraction, k0
+        "# waferloc evaluation\n\nCommand: `cargo xtask eval --seed {} --eyes {}{}{}` ({}). Map {} × {} px, {} eye-points ({}, {:.0} % off the map), default {} bases.\n\n",
+        opts.seed, opts.eyes, variation_flag, [("--screen", opts.screen), ("--pool", opts.pool)].iter().filter(|(_, v)| *v > 0).map(|(f, v)| format!(" {f} {v}")).collect::<String>(), report::today(), opts.map_size.0, opts.map_size.1, opts.eyes, variation_text, 100.0 * synth.negative_fraction, k0
     ));
     md.push_str(&format!(
         "Map: {features} features, {} bases, {} entries, {} bins; index {:.1} MiB = {:.0} B per map feature (entries {:.1} MiB, bases {:.1} MiB, points {:.1} MiB, bins {:.1} MiB); built in {:.1} s. Main pass {:.1} s on {} threads.\n\n",
@@ -638,36 +647,42 @@ fn precision_calibration(records: &[Record], k: usize) -> String {
 /// Why locatable eye-points were missed: the answer they got, and how many of them had the
 /// truth as their best candidate (what a sharper test, rather than better features, would win).
 fn miss_reasons(records: &[Record], k: usize, eye_size: (u32, u32)) -> String {
-    let mut by: BTreeMap<String, [usize; 2]> = BTreeMap::new();
+    // Keyed by the answer, bands of inliers by their lowest count (so that they sort by it).
+    let mut by: BTreeMap<(String, usize, String), [usize; 2]> = BTreeMap::new();
+    let plain = |label: String| (label.clone(), 0, label);
     for r in records.iter().filter(|r| r.truth.locatable() && r.outcomes[k].0 == Outcome::Miss) {
         let (key, best) = match &r.trace.answers[k] {
-            Localization::Ambiguous { candidates } => ("ambiguous".to_string(), candidates.first().copied()),
+            Localization::Ambiguous { candidates } => (plain("ambiguous".to_string()), candidates.first().copied()),
             Localization::NotFound(waferloc::NotFoundReason::NotVerified {
                 best_inliers,
                 best_false_alarm_log10,
                 best_transform,
             }) => {
-                let band = match best_inliers {
-                    0 => "no candidate verified".to_string(),
-                    n => format!(
-                        "best verified {}–{} inliers, log10 false alarms {}",
-                        n / 10 * 10,
-                        n / 10 * 10 + 9,
-                        if *best_false_alarm_log10 > -10.0 { "> −10" } else { "≤ −10" }
-                    ),
+                let odds = if *best_false_alarm_log10 > -10.0 { "> −10" } else { "≤ −10" };
+                let (lo, band) = match *best_inliers {
+                    0 => (0, "no candidate verified".to_string()),
+                    n @ 1..=29 => (n / 10 * 10, format!("{}–{}", n / 10 * 10, n / 10 * 10 + 9)),
+                    30..=49 => (30, "30–49".to_string()),
+                    50..=99 => (50, "50–99".to_string()),
+                    _ => (100, "100 or more".to_string()),
                 };
-                (format!("not found: not verified ({band})"), *best_transform)
+                let band =
+                    if lo == 0 { band } else { format!("best verified {band} inliers, log10 false alarms {odds}") };
+                (
+                    ("not found: not verified".to_string(), lo, format!("not found: not verified ({band})")),
+                    *best_transform,
+                )
             }
             Localization::NotFound(waferloc::NotFoundReason::EdgesDisagree { transform, .. }) => {
-                ("not found: corners and edges disagree (the corners' pose)".to_string(), Some(*transform))
+                (plain("not found: corners and edges disagree (the corners' pose)".to_string()), Some(*transform))
             }
             Localization::NotFound(reason) => {
                 let s = serde_json::to_value(reason)
                     .ok()
                     .and_then(|v| v.get("reason").and_then(|x| x.as_str()).map(String::from));
-                (format!("not found: {}", s.unwrap_or_default()), None)
+                (plain(format!("not found: {}", s.unwrap_or_default())), None)
             }
-            Localization::Found(_) => ("found".to_string(), None),
+            Localization::Found(_) => (plain("found".to_string()), None),
         };
         let at_truth = best.is_some_and(|t| {
             let pose = waferloc::Similarity::from_array(t);
@@ -681,7 +696,7 @@ fn miss_reasons(records: &[Record], k: usize, eye_size: (u32, u32)) -> String {
     let mut s = String::from(
         "## Why locatable eye-points were missed (default bases)\n\n| answer | eye-points | best candidate at the truth |\n|---|---|---|\n",
     );
-    for (k, [n, t]) in by {
+    for ((_, _, k), [n, t]) in by {
         s.push_str(&format!("| {k} | {n} | {t} |\n"));
     }
     s.push('\n');

@@ -191,9 +191,9 @@ fn parse_size(s: &str) -> Result<(u32, u32), String> {
 }
 
 /// The `--quick` gate's hit-rate floor: a little below the measured figure (docs/BENCHMARKS.md).
-const GATE_MIN_HIT: f64 = 0.675;
+const GATE_MIN_HIT: f64 = 0.66;
 /// The `--quick` gate's miss-rate ceiling.
-const GATE_MAX_MISS: f64 = 0.325;
+const GATE_MAX_MISS: f64 = 0.34;
 
 /// The workspace root (xtask lives one level below it).
 fn project_root() -> PathBuf {

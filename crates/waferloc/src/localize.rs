@@ -15,7 +15,7 @@ use waferloc_verify::{
 use crate::edges::{EyeEdges, FIRM_ANCHOR_WEIGHT, REFINE_ANCHOR_WEIGHT};
 use crate::map::WaferMap;
 use crate::pool::{PoolEntry, PosePool};
-use crate::shifts::{frequent_displacements, recurring_shifts, PointGrid, REPEAT_PX};
+use crate::shifts::{frequent_displacements, period_repeats, recurring_shifts, PointGrid, REPEAT_PX};
 use crate::Error;
 
 /// How the localizer works. Defaults are the tuned ones of the standard benchmark.
@@ -922,21 +922,31 @@ impl<'m> Localizer<'m> {
     /// Binomial tail with the per-point rate measured around the pose where the structure makes
     /// accidents likelier than the density model says, at three tolerances (chance matches spread
     /// over the whole tolerance disc, true ones crowd its centre), the best of the three paying
-    /// for the choice.
+    /// for the choice. Inliers along a period of their own (a comb's teeth, a lattice's points)
+    /// count only where the map's chain along it starts: the fit that lays one tooth on the map
+    /// lays the rest.
     fn chance_by_accident(&self, s: &Scored, eye: &EyeFeatures) -> (f64, f64) {
         let cfg = &self.config;
         let t = s.hypothesis.transform;
         let (pts, dirs) = self.map.points_near(&t, eye.field());
         let local = local_chance_rate(eye, MapPoints { points: &pts, directions: &dirs }, &t, &cfg.verify);
         let p_full = local.max(model_chance_rate(eye, &cfg.verify));
-        let distances = &s.hypothesis.residuals_px;
+        // Inliers that only repeat the map by a period of theirs are no evidence of their own.
+        let map_side: Vec<[f64; 2]> = s.matches.iter().map(|&(_, m)| m).collect();
+        let around = PointGrid::new(self.map.points_around(&t, eye.field(), PERIOD_REACH_PX));
+        let min_recur = PERIOD_MIN_RECUR.min((PERIOD_SHARE * map_side.len() as f64).ceil() as usize);
+        let repeats = period_repeats(&map_side, &around, PERIOD_REACH_PX, min_recur);
+        let n_repeats = repeats.iter().filter(|&&r| r).count();
+        let distances: Vec<f64> =
+            s.hypothesis.residuals_px.iter().zip(&repeats).filter(|(_, &r)| !r).map(|(&d, _)| d).collect();
+        let trials = s.hypothesis.tested.saturating_sub(n_repeats);
         let tau = cfg.verify.inlier_tolerance_px;
         let chance = [0.5, 0.7, 1.0]
             .iter()
             .map(|f| {
                 let k = distances.iter().filter(|&&d| d <= f * tau).count();
                 let p = (p_full * f * f).min(1.0);
-                3f64.log10() + chance_log10(k, s.hypothesis.tested, p)
+                3f64.log10() + chance_log10(k, trials, p)
             })
             .fold(f64::INFINITY, f64::min);
         (chance, p_full)
@@ -1160,6 +1170,13 @@ const PRIOR_SLACK_SCALE: f64 = 0.04;
 /// tried, at most (six: a grating's pitch can rank below the first three beside the logic
 /// around it, `docs/BENCHMARKS.md`, "Bases on the eye-point's grid") …
 const FIELD_SHIFTS: usize = 6;
+/// A period of a pose's inliers' map points, up to this long (map px: pads repeat at up to 86) …
+const PERIOD_REACH_PX: f64 = 100.0;
+/// … under which at least this many of them recur, or this share of them (a few inliers on a
+/// row of pads), leaves as evidence only those where the map's chain along it starts
+/// (`docs/BENCHMARKS.md`, "Combs and lattices count once").
+const PERIOD_MIN_RECUR: usize = 16;
+const PERIOD_SHARE: f64 = 0.5;
 /// … each shared by at least this fraction as many point pairs as the best pose has inliers; and
 /// of the displacements from its inliers' map points to the map around them, at most …
 const INLIER_SHIFTS: usize = 6;

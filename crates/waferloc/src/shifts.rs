@@ -1,5 +1,6 @@
 //! Displacements under which the map repeats itself near a pose: where a view of repeated
-//! structure (an array, a row of pads, a block placed twice) matches the map again.
+//! structure (an array, a row of pads, a block placed twice) matches the map again; and which of
+//! a pose's inliers only repeat others by such a displacement, and so are no evidence of their own.
 
 // Tens of thousands of look-ups per decision: a fast hash (foldhash), not SipHash. Nothing here
 // depends on the maps' iteration order.
@@ -187,9 +188,64 @@ pub(crate) fn recurring_shifts(
     out
 }
 
+/// Which of `points` (the map points of a pose's inliers) only repeat the map by a period of
+/// theirs: `p` repeats when `p − d` is a point of `map` (the map around the pose), for a
+/// displacement `d` (longer than 4 px, shorter than `reach`) under which at least `min_recur` of
+/// `points` recur among themselves (a count, not a share: a view may hold two arrays of their own
+/// pitches side by side, each under half of what it shows).
+///
+/// Matches along a comb or a lattice are not independent: once one tooth of a row of line ends
+/// lies on one of the map's, a scale that fits the pitch lays the rest on theirs, wherever that
+/// is. Only where the map's chain along a period starts does a match say where the view lies (a
+/// view of a routing channel's clipped ends, off the map, matched 29 teeth of a map comb at a
+/// scale of 0.857; a view of an array, one cell along it).
+pub(crate) fn period_repeats(points: &[[f64; 2]], map: &PointGrid, reach: f64, min_recur: usize) -> Vec<bool> {
+    let own = PointGrid::new(points.to_vec());
+    let recur = |d: [f64; 2]| {
+        points.iter().filter(|p| own.nearest_within([p[0] + d[0], p[1] + d[1]], REPEAT_PX).is_some()).count()
+    };
+    if points.len() < min_recur.max(1) {
+        return vec![false; points.len()];
+    }
+    let share = min_recur as f64 / points.len() as f64;
+    // One sign of each period: a chain's first point has no predecessor.
+    let mut periods: Vec<[f64; 2]> = Vec::new();
+    // Shortest first: a multiple then finds its period already there.
+    let mut shifts = recurring_shifts(points, &own, reach, 4.0, share, PERIODS);
+    shifts.sort_by(|a, b| a.0[0].hypot(a.0[1]).total_cmp(&b.0[0].hypot(b.0[1])));
+    for (d, _) in shifts {
+        let d = if d[1] > 0.0 || (d[1] == 0.0 && d[0] > 0.0) { d } else { [-d[0], -d[1]] };
+        // A multiple of a period makes no chain the period does not (and meets chance points).
+        let multiple = |q: &[f64; 2]| {
+            let k = ((d[0] * q[0] + d[1] * q[1]) / (q[0] * q[0] + q[1] * q[1])).round();
+            k != 0.0 && (d[0] - k * q[0]).hypot(d[1] - k * q[1]) <= REPEAT_PX
+        };
+        if !periods.iter().any(multiple) && recur(d) >= min_recur {
+            periods.push(d);
+        }
+    }
+    points
+        .iter()
+        .map(|p| periods.iter().any(|d| map.nearest_within([p[0] - d[0], p[1] - d[1]], REPEAT_PX).is_some()))
+        .collect()
+}
+
+/// Shifts looked for by [`period_repeats`], each sign apart: enough for two lattices' periods
+/// after the multiples and diagonals of the first (a lattice recurs under each almost as often).
+const PERIODS: usize = 24;
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Uniform numbers in [0, 1) from a seeded LCG.
+    fn uniform(seed: u64) -> impl FnMut() -> f64 {
+        let mut state = seed;
+        move || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        }
+    }
 
     fn has(shifts: &[([f64; 2], usize)], d: [f64; 2], at_least: usize) -> bool {
         shifts.iter().any(|(s, c)| (s[0] - d[0]).abs() < 0.01 && (s[1] - d[1]).abs() < 0.01 && *c >= at_least)
@@ -208,11 +264,7 @@ mod tests {
     #[test]
     fn a_block_placed_twice_recurs_at_its_offset_and_nothing_else_does() {
         // 30 scattered points and their copy 120.3 px right and 0.4 px down.
-        let mut state = 7u64;
-        let mut next = || {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (state >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut next = uniform(7);
         let block: Vec<[f64; 2]> = (0..30).map(|_| [100.0 * next(), 100.0 * next()]).collect();
         let mut all = block.clone();
         all.extend(block.iter().map(|p| [p[0] + 120.3, p[1] + 0.4]));
@@ -220,6 +272,49 @@ mod tests {
         assert_eq!(shifts.len(), 1, "{shifts:?}");
         assert!((shifts[0].0[0] - 120.3).abs() < 1e-9 && (shifts[0].0[1] - 0.4).abs() < 1e-9, "{shifts:?}");
         assert_eq!(shifts[0].1, 30);
+    }
+
+    #[test]
+    fn of_a_comb_only_each_chains_first_tooth_is_evidence() {
+        // A row of 30 line-end corners, 4 and 8 px apart in turn (lines 4 px wide at a pitch of
+        // 12), and 6 corners scattered off it. (At 5.5 and 6.5 px the row is near enough
+        // periodic at 6 px, within the 1 px that makes two points one, to be a single chain.)
+        let mut pts: Vec<[f64; 2]> =
+            (0..30).map(|i| [100.0 + 12.0 * (i / 2) as f64 + 4.0 * (i % 2) as f64, 50.0]).collect();
+        pts.extend([[10.0, 10.0], [37.0, 91.0], [150.0, 140.0], [260.0, 17.0], [301.0, 120.0], [73.0, 160.0]]);
+        let repeats = period_repeats(&pts, &PointGrid::new(pts.clone()), 100.0, 8);
+        // The two chains along the pitch start at the first two teeth; the rest repeat them.
+        let free: Vec<usize> = (0..pts.len()).filter(|&i| !repeats[i]).collect();
+        assert_eq!(free, vec![0, 1, 30, 31, 32, 33, 34, 35]);
+        // Where the map's comb goes on beyond the view, its first teeth in view repeat it too.
+        let mut map = pts.clone();
+        map.extend([[88.0, 50.0], [92.0, 50.0]]);
+        let repeats = period_repeats(&pts, &PointGrid::new(map), 100.0, 8);
+        assert_eq!((0..pts.len()).filter(|&i| !repeats[i]).collect::<Vec<_>>(), vec![30, 31, 32, 33, 34, 35]);
+        // A lattice is one match, however many points it has.
+        let lattice: Vec<[f64; 2]> =
+            (0..6).flat_map(|j| (0..6).map(move |i| [i as f64 * 14.5, j as f64 * 20.0])).collect();
+        let repeats = period_repeats(&lattice, &PointGrid::new(lattice.clone()), 100.0, 8);
+        assert_eq!(repeats.iter().filter(|&&r| !r).count(), 1);
+    }
+
+    #[test]
+    fn scattered_points_and_short_rows_repeat_nothing() {
+        let mut next = uniform(11);
+        let mut pts: Vec<[f64; 2]> = (0..60).map(|_| [256.0 * next(), 256.0 * next()]).collect();
+        let repeats = |pts: &[[f64; 2]]| period_repeats(pts, &PointGrid::new(pts.to_vec()), 100.0, 8);
+        assert!(repeats(&pts).iter().all(|&r| !r));
+        // A row of 6 periodic points among them: too short a chain to be told from chance.
+        pts.extend((0..6).map(|i| [300.0 + 30.0 * i as f64, 300.0]));
+        assert!(repeats(&pts).iter().all(|&r| !r));
+        // Two rows of 12 of their own pitches beside them: each row counts once.
+        pts.extend((0..12).map(|i| [20.0 + 12.5 * i as f64, 400.0]));
+        pts.extend((0..12).map(|i| [20.0 + 17.0 * i as f64, 450.0]));
+        // (A scattered point may lie by chance within 1 px of a row's period from another.)
+        let r = repeats(&pts);
+        assert!(r[..66].iter().filter(|&&r| r).count() <= 2, "{:?}", &r[..66]);
+        assert_eq!(r[66..].iter().filter(|&&r| !r).count(), 2, "{:?}", &r[66..]);
+        assert!(repeats(&[]).is_empty());
     }
 
     #[test]
