@@ -721,6 +721,9 @@ fn predicted_vs_observed(records: &[Record], k: usize) -> String {
         }
     }
     let q = |v: &mut Vec<f64>| {
+        if v.is_empty() {
+            return "none".to_string();
+        }
         format!(
             "min {:.2}, median {:.2}, p95 {:.2}, max {:.2}",
             quantile(v, 0.0),
