@@ -54,6 +54,16 @@ impl PointGrid {
     }
 }
 
+/// `d` or `−d`, whichever has y > 0 (or y = 0 and x > 0): one sign
+/// for a displacement and its reverse.
+fn one_sign(d: [f64; 2]) -> [f64; 2] {
+    if d[1] > 0.0 || (d[1] == 0.0 && d[0] > 0.0) {
+        d
+    } else {
+        [-d[0], -d[1]]
+    }
+}
+
 /// A histogram bin: its pairs and the sum of their displacements.
 type Bin = (usize, [f64; 2]);
 
@@ -69,7 +79,7 @@ pub(crate) fn frequent_displacements(points: &[[f64; 2]], reach: f64, floor: usi
             if len < 4.0 || len > reach {
                 continue;
             }
-            let d = if d[1] > 0.0 || (d[1] == 0.0 && d[0] > 0.0) { d } else { [-d[0], -d[1]] };
+            let d = one_sign(d);
             let bin = hist.entry(((d[0] / BIN_PX).round() as i64, (d[1] / BIN_PX).round() as i64)).or_default();
             bin.0 += 1;
             bin.1 = [bin.1[0] + d[0], bin.1[1] + d[1]];
@@ -200,13 +210,13 @@ pub(crate) fn recurring_shifts(
 /// view of a routing channel's clipped ends, off the map, matched 29 teeth of a map comb at a
 /// scale of 0.857; a view of an array, one cell along it).
 pub(crate) fn period_repeats(points: &[[f64; 2]], map: &PointGrid, reach: f64, min_recur: usize) -> Vec<bool> {
+    if points.len() < min_recur.max(1) {
+        return vec![false; points.len()];
+    }
     let own = PointGrid::new(points.to_vec());
     let recur = |d: [f64; 2]| {
         points.iter().filter(|p| own.nearest_within([p[0] + d[0], p[1] + d[1]], REPEAT_PX).is_some()).count()
     };
-    if points.len() < min_recur.max(1) {
-        return vec![false; points.len()];
-    }
     let share = min_recur as f64 / points.len() as f64;
     // One sign of each period: a chain's first point has no predecessor.
     let mut periods: Vec<[f64; 2]> = Vec::new();
@@ -214,7 +224,7 @@ pub(crate) fn period_repeats(points: &[[f64; 2]], map: &PointGrid, reach: f64, m
     let mut shifts = recurring_shifts(points, &own, reach, 4.0, share, PERIODS);
     shifts.sort_by(|a, b| a.0[0].hypot(a.0[1]).total_cmp(&b.0[0].hypot(b.0[1])));
     for (d, _) in shifts {
-        let d = if d[1] > 0.0 || (d[1] == 0.0 && d[0] > 0.0) { d } else { [-d[0], -d[1]] };
+        let d = one_sign(d);
         // A multiple of a period makes no chain the period does not (and meets chance points).
         let multiple = |q: &[f64; 2]| {
             let k = ((d[0] * q[0] + d[1] * q[1]) / (q[0] * q[0] + q[1] * q[1])).round();
