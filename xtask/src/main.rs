@@ -93,7 +93,8 @@ enum Task {
         /// with --incremental, 100; with --track, 100 timed absolutely beside the scan).
         #[arg(long)]
         timing_eyes: Option<u64>,
-        /// The CI regression run: 1,000 eye-points, no side studies, and fail outside the gates.
+        /// The CI regression run: 1,000 eye-points, no side studies, and fail outside the gates
+        /// (the standard mix, or with `--variation none` the views without variation).
         #[arg(long)]
         quick: bool,
         /// Variation of the eye-points: `full` (the standard mix), `none`, or one kind alone
@@ -194,6 +195,23 @@ fn parse_size(s: &str) -> Result<(u32, u32), String> {
 const GATE_MIN_HIT: f64 = 0.66;
 /// The `--quick` gate's miss-rate ceiling.
 const GATE_MAX_MISS: f64 = 0.34;
+/// The same for `--quick --variation none`: the easiest views, where look-alikes match
+/// exactly and a false alarm is confident; none is allowed.
+const CLEAN_GATE_MIN_HIT: f64 = 0.88;
+const CLEAN_GATE_MAX_MISS: f64 = 0.12;
+
+/// The `--quick` run's gate for `variation`: the standard mix or no variation; other mixes have
+/// no measured floor.
+fn quick_gate(variation: &waferloc_synth::VariationConfig) -> Result<eval::Gate> {
+    use waferloc_synth::VariationConfig;
+    if *variation == VariationConfig::full() {
+        Ok(eval::Gate { min_hit_rate: GATE_MIN_HIT, max_false_alarms: 2, max_miss_rate: GATE_MAX_MISS })
+    } else if *variation == VariationConfig::clean() {
+        Ok(eval::Gate { min_hit_rate: CLEAN_GATE_MIN_HIT, max_false_alarms: 0, max_miss_rate: CLEAN_GATE_MAX_MISS })
+    } else {
+        bail!("--quick gates the full mix and --variation none only (other mixes have no measured floor)")
+    }
+}
 
 /// The workspace root (xtask lives one level below it).
 fn project_root() -> PathBuf {
@@ -264,12 +282,8 @@ fn main() -> Result<()> {
                     map_size,
                     side_eyes: 0,
                     timing_eyes: 200,
-                    gate: Some(eval::Gate {
-                        min_hit_rate: GATE_MIN_HIT,
-                        max_false_alarms: 2,
-                        max_miss_rate: GATE_MAX_MISS,
-                    }),
-                    variation: waferloc_synth::VariationConfig::full(),
+                    gate: Some(quick_gate(&variation)?),
+                    variation,
                     screen,
                     pool,
                     edges,

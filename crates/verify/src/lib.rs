@@ -106,6 +106,12 @@ impl EyeFeatures {
         &self.points
     }
 
+    /// Each point's direction (radians; NaN where unknown), as given to
+    /// [`EyeFeatures::with_directions`]; empty without directions.
+    pub fn directions(&self) -> &[f64] {
+        &self.directions
+    }
+
     /// The field size.
     pub fn field(&self) -> (u32, u32) {
         self.field

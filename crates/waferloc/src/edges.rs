@@ -10,7 +10,7 @@
 //! localizer uses it only beside the corners' test, never alone.
 
 use waferloc_features::{accepted_bins_at, bin_position, EdgeRaster, EdgeSample, ORIENTATION_BINS};
-use waferloc_verify::Similarity;
+use waferloc_verify::{EyeFeatures, Similarity};
 
 /// The distances, map px, by which [`EyeEdges::local_excess`] moves a pose.
 const LOCAL_SHIFTS_PX: [f64; 3] = [8.0, 16.0, 32.0];
@@ -204,6 +204,35 @@ impl EyeEdges {
     }
 }
 
+/// How far along each arm of an L-corner [`corners_on_edges`] looks for the arm's edge, eye px.
+const ARM_PX: f64 = 3.0;
+
+/// Which of the eye-point's corners `eye` (points with their bisectors) the map's edges show
+/// under `eye_to_map`: an edge along each of the corner's two arms (at ±45° from its bisector,
+/// [`ARM_PX`] from it) with the arm's direction. The map's corners are capped per cell, and over
+/// an array the cap keeps a different subset at each place, as the eye-point's does; its edges
+/// are not capped. A corner without a bisector is never shown.
+pub(crate) fn corners_on_edges(raster: &EdgeRaster, eye: &EyeFeatures, eye_to_map: &Similarity) -> Vec<bool> {
+    use std::f64::consts::{FRAC_PI_2, FRAC_PI_4};
+    let turn = eye_to_map.b.atan2(eye_to_map.a);
+    let reach = ARM_PX * eye_to_map.scale();
+    let arm_shown = |m: [f64; 2], along: f64| {
+        let p = [m[0] + reach * along.cos(), m[1] + reach * along.sin()];
+        // An edge's direction is its gradient's, across the arm.
+        raster.agrees(p, (along + FRAC_PI_2).rem_euclid(std::f64::consts::PI))
+    };
+    eye.points()
+        .iter()
+        .zip(eye.directions())
+        .map(|(&e, &bisector)| {
+            let m = eye_to_map.apply(e);
+            bisector.is_finite()
+                && arm_shown(m, bisector + turn + FRAC_PI_4)
+                && arm_shown(m, bisector + turn - FRAC_PI_4)
+        })
+        .collect()
+}
+
 /// The mean of the wrong poses' counts, and their spread with a floor: Poisson's, and one sample.
 fn spread(null: &[f64]) -> (f64, f64) {
     let mean = null.iter().sum::<f64>() / null.len() as f64;
@@ -369,5 +398,38 @@ mod tests {
         // A bound that the pose cannot beat ends the count; one it can, does not.
         assert_eq!(eye.screen(&raster, &wrong, all), None);
         assert_eq!(eye.screen(&raster, &truth, all - 1), Some(all));
+    }
+
+    #[test]
+    fn the_edges_show_an_l_corner_where_the_pose_lays_it_on_a_corner_of_the_map() {
+        use std::f64::consts::FRAC_PI_4;
+        // One bright rectangle covering pixels 40..80 × 50..90: its sides lie at 39.5 / 79.5 and
+        // 49.5 / 89.5.
+        let (w, h) = (160u32, 160u32);
+        let px = (0..w * h)
+            .map(|i| if (40..80).contains(&(i % w)) && (50..90).contains(&(i / w)) { 200.0 } else { 30.0 })
+            .collect();
+        let mut raster = EdgeRaster::new(w, h);
+        raster.add_tile([0.0, 0.0], &GrayImage::new(w, h, px).unwrap(), &EdgeConfig::default()).unwrap();
+        // The eye-point is the map from (20, 30): its corners, each bisector pointing into the
+        // rectangle; the last has no bisector.
+        let corners = [
+            ([19.5, 19.5], FRAC_PI_4),
+            ([59.5, 19.5], 3.0 * FRAC_PI_4),
+            ([19.5, 59.5], -FRAC_PI_4),
+            ([59.5, 59.5], -3.0 * FRAC_PI_4),
+            ([59.5, 19.5], f64::NAN),
+        ];
+        let eye = EyeFeatures::new(corners.iter().map(|c| c.0).collect(), (100, 100))
+            .unwrap()
+            .with_directions(corners.iter().map(|c| c.1).collect());
+        let truth = Similarity { a: 1.0, b: 0.0, tx: 20.0, ty: 30.0 };
+        assert_eq!(corners_on_edges(&raster, &eye, &truth), [true, true, true, true, false]);
+        // Moved 10 px into the rectangle, no corner is shown; moved 20 px along its top and
+        // bottom sides, one arm of each corner there lies on the side and the other does not.
+        for (dx, dy) in [(10.0, 10.0), (20.0, 0.0)] {
+            let moved = Similarity { tx: 20.0 + dx, ty: 30.0 + dy, ..truth };
+            assert!(corners_on_edges(&raster, &eye, &moved).iter().all(|&c| !c), "moved by ({dx}, {dy})");
+        }
     }
 }

@@ -12,7 +12,7 @@ use waferloc_verify::{
     Hypothesis, MapPoints, Similarity, VerifyConfig,
 };
 
-use crate::edges::{EyeEdges, FIRM_ANCHOR_WEIGHT, REFINE_ANCHOR_WEIGHT};
+use crate::edges::{corners_on_edges, EyeEdges, FIRM_ANCHOR_WEIGHT, REFINE_ANCHOR_WEIGHT};
 use crate::map::WaferMap;
 use crate::pool::{PoolEntry, PosePool};
 use crate::shifts::{frequent_displacements, period_repeats, recurring_shifts, PointGrid, REPEAT_PX};
@@ -535,6 +535,9 @@ struct Scored {
     /// Rivals weighed against this pose: each one's centre, and the log10 chances of the
     /// features only this pose explains and of those only the rival explains.
     rival_chances: Vec<([f64; 2], f64, f64)>,
+    /// Whether this pose may outweigh rivals at all (few of its map points land on nothing in
+    /// the eye-point, [`HOLE_SHARE`]), once computed.
+    may_settle: Option<bool>,
     /// log10 chance of its edge agreement by accident, once computed.
     edge_chance_log10: Option<f64>,
     /// The pose refined on the edges, once computed (`Some(None)`: it could not be).
@@ -614,6 +617,8 @@ impl<'m> Localizer<'m> {
         let eye_pts: Vec<[f64; 2]> = corners.iter().map(|c| [c.x as f64, c.y as f64]).collect();
         let eye_features =
             EyeFeatures::new(eye_pts, field)?.with_directions(corners.iter().map(|c| c.bisector as f64).collect());
+        // Which corners are L-corners, as the index counts them: the only ones that settle rivals.
+        let l_corners: Vec<bool> = corners.iter().map(|c| self.map.index().config().basis_corner(c, 0.0)).collect();
         let edges = match self.map.edges() {
             Some(raster) => {
                 Some((raster, EyeEdges::new(&edge_samples(eye, &cfg.edges)?))).filter(|(_, e)| !e.is_empty())
@@ -744,7 +749,8 @@ impl<'m> Localizer<'m> {
                     self.verify_candidate(&c, k, &eye_features, prior, &mut scored);
                 }
             }
-            let answer = self.decide(&mut scored, trace.verifications, any_candidate, &eye_features, edges.as_ref());
+            let answer =
+                self.decide(&mut scored, trace.verifications, any_candidate, &eye_features, &l_corners, edges.as_ref());
             // Stop early only on a pose that explains a good share of the eye-point: a shifted
             // copy of repeated structure can pass the chance test while explaining only part of
             // it, and the next bases may find the pose that explains it all.
@@ -807,6 +813,7 @@ impl<'m> Localizer<'m> {
             chance: None,
             repeats: None,
             rival_chances: Vec::new(),
+            may_settle: None,
             edge_chance_log10: None,
             refined: None,
         });
@@ -954,28 +961,58 @@ impl<'m> Localizer<'m> {
 
     /// The transforms of `rivals` less those `best` outweighs, and how many it does
     /// ([`LocalizerConfig::ambiguity_settle_log10`]; none when settling is off). `best`
-    /// outweighs a rival when the eye features that only it explains (its inliers farther than
-    /// `SETTLE_REACH` τ from every map point under the rival) are too many to be accidents of its
+    /// outweighs a rival when the eye's L-corners that only it explains (its inliers that
+    /// neither lie within `SETTLE_REACH` τ of a map point under the rival nor have their two
+    /// arms on the map's edges there, [`corners_on_edges`]) are too many to be accidents of its
     /// other map points at `chance_rate` per point (`best`'s own), while those only the rival
-    /// explains could be accidents of the rival's other map points at the same rate. The chances
-    /// are kept with `best`: `decide` runs after every basis, and the same rivals come back.
+    /// explains could be accidents of the rival's other map points at the same rate. Only
+    /// L-corners (`l_corners`) count, and the edges count with the points, because over an array
+    /// the map's and the eye-point's corners are capped per cell, keep different subsets of the
+    /// motif's corners at each place and make odd corners of its tight spots at each sampling
+    /// phase: any copy of the array "explains" features that the others do not. And `best`
+    /// outweighs nothing when over [`HOLE_SHARE`] of its map points land where the eye-point has
+    /// no feature: a pose that lays an array onto the eye-point's blank margin is no better than
+    /// its rivals, whatever it explains. The chances are kept with `best`: `decide` runs after
+    /// every basis, and the same rivals come back.
     fn unsettled(
         &self,
         best: &mut Scored,
         chance_rate: f64,
         rivals: &[&Hypothesis],
         eye: &EyeFeatures,
+        l_corners: &[bool],
+        raster: Option<&EdgeRaster>,
     ) -> (Vec<[f64; 4]>, usize) {
+        let all = || (rivals.iter().map(|r| r.transform.to_array()).collect(), 0);
         let Some(threshold) = self.config.ambiguity_settle_log10.filter(|_| !rivals.is_empty()) else {
-            return (rivals.iter().map(|r| r.transform.to_array()).collect(), 0);
+            return all();
         };
+        let may_settle = *best.may_settle.get_or_insert_with(|| {
+            let t = &best.hypothesis.transform;
+            let (holes, inside) = holes(eye, &self.map.points_near(t, eye.field()).0, t);
+            holes as f64 <= HOLE_SHARE * inside as f64
+        });
+        if !may_settle {
+            return all();
+        }
         let threshold = threshold - (rivals.len() as f64).log10();
         let cfg = &self.config;
         let reach = SETTLE_REACH * cfg.verify.inlier_tolerance_px;
-        // The eye features a pose's map points land on within the reach.
+        // The eye features a pose explains, as far as settling goes: those its map points land
+        // on within the reach or its edges show, and every feature that is no L-corner.
         let near = |h: &Hypothesis| {
             let (pts, dirs) = self.map.points_near(&h.transform, eye.field());
-            explained(eye, MapPoints { points: &pts, directions: &dirs }, &h.transform, h.shift_px, reach, &cfg.verify)
+            let side = MapPoints { points: &pts, directions: &dirs };
+            let mut flags = explained(eye, side, &h.transform, h.shift_px, reach, &cfg.verify);
+            if let Some(raster) = raster {
+                for (f, shown) in flags.iter_mut().zip(corners_on_edges(raster, eye, &h.transform)) {
+                    *f |= shown;
+                }
+            }
+            for (f, &l) in flags.iter_mut().zip(l_corners) {
+                *f |= !l;
+            }
+            flags
         };
         let only = |h: &Hypothesis, other: &[bool]| h.inliers.iter().filter(|&&(e, _)| !other[e as usize]).count();
         // Trials: the map points of a pose less those on what both explain.
@@ -1012,6 +1049,7 @@ impl<'m> Localizer<'m> {
         verifications: usize,
         any_candidate: bool,
         eye: &EyeFeatures,
+        l_corners: &[bool],
         edges: Option<&(&EdgeRaster, EyeEdges)>,
     ) -> Localization {
         let cfg = &self.config;
@@ -1071,12 +1109,13 @@ impl<'m> Localizer<'m> {
             .filter(|s| s.hypothesis.inliers.len() as f64 >= cfg.ambiguity_ratio * best.hypothesis.inliers.len() as f64)
             .map(|s| &s.hypothesis)
             .collect();
-        let (rivals, mut ruled_out) = self.unsettled(best, chance_rate, &rivals, eye);
+        let (rivals, mut ruled_out) = self.unsettled(best, chance_rate, &rivals, eye, l_corners, edges.map(|e| e.0));
         let repeats = if rivals.is_empty() {
             if scored[0].repeats.is_none() {
                 let repeats = self.repeats(&scored[0], eye);
                 let repeats: Vec<&Hypothesis> = repeats.iter().collect();
-                scored[0].repeats = Some(self.unsettled(&mut scored[0], chance_rate, &repeats, eye));
+                scored[0].repeats =
+                    Some(self.unsettled(&mut scored[0], chance_rate, &repeats, eye, l_corners, edges.map(|e| e.0)));
             }
             let (repeats, n) = scored[0].repeats.clone().unwrap_or_default();
             ruled_out += n;
@@ -1194,6 +1233,32 @@ const SETTLE_REACH: f64 = 2.0;
 /// … and the features only the rival explains must be likelier than this (log10) by accident.
 const RIVAL_ACCIDENT_LOG10: f64 = -2.0;
 
+/// Of `map_points` (map px) that `eye_to_map` lays inside the eye-point's field, at least
+/// [`HOLE_BORDER_PX`] from its sides, how many land where the eye-point has no feature within
+/// reach of matching (5 px), and of how many.
+fn holes(eye: &EyeFeatures, map_points: &[[f64; 2]], eye_to_map: &Similarity) -> (usize, usize) {
+    let Some(to_eye) = eye_to_map.inverse() else { return (0, 0) };
+    let (w, h) = (eye.field().0 as f64, eye.field().1 as f64);
+    let b = HOLE_BORDER_PX;
+    let inside: Vec<[f64; 2]> = map_points
+        .iter()
+        .map(|&m| to_eye.apply(m))
+        .filter(|q| q[0] >= b && q[1] >= b && q[0] <= w - b && q[1] <= h - b)
+        .collect();
+    let holes = inside.iter().filter(|&&q| eye.nearest_within_reach(q).is_none()).count();
+    (holes, inside.len())
+}
+
+/// [`holes`] reads only map points this far inside the field, eye px: the detector finds no
+/// corner within a few px of the border.
+const HOLE_BORDER_PX: f64 = 8.0;
+/// A pose with more than this share of its map points on nothing in the eye-point
+/// ([`holes`]) outweighs no rival. Without variation the right pose over an array leaves about
+/// 6 % of its map points on nothing (the corners capped away), and a copy of an array laid onto
+/// an eye-point's blank margin 45 %; obliteration and blur leave more on right poses. 0.15 and
+/// 0.3 turn away the same false alarm; 0.3 keeps 12 more hits on seed 3 (`docs/BENCHMARKS.md`).
+const HOLE_SHARE: f64 = 0.3;
+
 /// Screened candidates with fewer hits than this fraction of the best one's are not verified.
 const SCREEN_FRACTION: f64 = 0.85;
 
@@ -1211,4 +1276,29 @@ fn eye_center(field: (u32, u32)) -> [f64; 2] {
 fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
     let (dx, dy) = (a[0] - b[0], a[1] - b[1]);
     (dx * dx + dy * dy).sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn holes_are_the_map_points_laid_where_the_eye_point_shows_nothing() {
+        // Features every 10 px over the left half of a 100-px field; map points every 10 px over
+        // all of it, moved (30, 40) on the map.
+        let grid = |x_end: f64| -> Vec<[f64; 2]> {
+            (0..10)
+                .flat_map(|j| (0..10).map(move |i| [5.0 + 10.0 * i as f64, 5.0 + 10.0 * j as f64]))
+                .filter(|p| p[0] < x_end)
+                .collect()
+        };
+        let eye = EyeFeatures::new(grid(50.0), (100, 100)).unwrap();
+        let eye_to_map = Similarity { a: 1.0, b: 0.0, tx: 30.0, ty: 40.0 };
+        let map: Vec<[f64; 2]> = grid(100.0).iter().map(|&p| eye_to_map.apply(p)).collect();
+        // 8 × 8 points lie inside the border (x and y from 15 to 85); those with x ≥ 55 are holes.
+        assert_eq!(holes(&eye, &map, &eye_to_map), (4 * 8, 8 * 8));
+        // Laid 2 px off, every point still has a feature within reach; off the field, none counts.
+        assert_eq!(holes(&eye, &map, &Similarity { tx: 32.0, ..eye_to_map }).0, 4 * 8);
+        assert_eq!(holes(&eye, &map, &Similarity { tx: 1000.0, ..eye_to_map }), (0, 0));
+    }
 }
