@@ -542,6 +542,27 @@ pub fn explained(
     flags
 }
 
+/// Of the map points (map px) that `transform` (eye px → map px) lays inside the eye-point's
+/// field, at least `border_px` from its sides, how many land where the eye-point has no feature
+/// within reach of matching (5 px, [`EyeFeatures::nearest_within_reach`]) — holes — and of how
+/// many. A pose that lays structure where the view shows none is wrong there, however much it
+/// explains elsewhere.
+///
+/// ```
+/// use waferloc_verify::{holes, EyeFeatures, Similarity};
+/// let eye = EyeFeatures::new(vec![[20.0, 20.0], [40.0, 40.0], [60.0, 60.0]], (100, 100)).unwrap();
+/// let identity = Similarity { a: 1.0, b: 0.0, tx: 0.0, ty: 0.0 };
+/// // Two map points on features, one 20 px from any, one outside the border.
+/// let map = [[21.0, 20.0], [40.0, 42.0], [80.0, 20.0], [2.0, 50.0]];
+/// assert_eq!(holes(&eye, &map, &identity, 8.0), (1, 3));
+/// ```
+pub fn holes(eye: &EyeFeatures, map_points: &[[f64; 2]], transform: &Similarity, border_px: f64) -> (usize, usize) {
+    let Some(to_eye) = transform.inverse() else { return (0, 0) };
+    let inside = project(map_points, &to_eye, eye.field, border_px);
+    let holes = inside.iter().filter(|&&(_, q)| eye.nearest_within_reach(q).is_none()).count();
+    (holes, inside.len())
+}
+
 /// The chance that a map point lands on an eye feature at a *wrong* pose near `transform`,
 /// measured rather than modelled: the pose is shifted in the eye frame by 24 vectors (8
 /// directions × 4, 9 and 16 px) and the matches each shifted pose finds are counted. Structured
@@ -786,5 +807,25 @@ mod tests {
         {
             assert!(h.chance_log10 > -3.0, "{h:?}");
         }
+    }
+
+    #[test]
+    fn holes_are_the_map_points_laid_where_the_eye_point_shows_nothing() {
+        // Features every 10 px over the left half of a 100-px field; map points every 10 px over
+        // all of it, moved (30, 40) on the map.
+        let grid = |x_end: f64| -> Vec<[f64; 2]> {
+            (0..10)
+                .flat_map(|j| (0..10).map(move |i| [5.0 + 10.0 * i as f64, 5.0 + 10.0 * j as f64]))
+                .filter(|p| p[0] < x_end)
+                .collect()
+        };
+        let eye = EyeFeatures::new(grid(50.0), (100, 100)).unwrap();
+        let eye_to_map = Similarity { a: 1.0, b: 0.0, tx: 30.0, ty: 40.0 };
+        let map: Vec<[f64; 2]> = grid(100.0).iter().map(|&p| eye_to_map.apply(p)).collect();
+        // 8 × 8 points lie inside the border (x and y from 15 to 85); those with x ≥ 55 are holes.
+        assert_eq!(holes(&eye, &map, &eye_to_map, 8.0), (4 * 8, 8 * 8));
+        // Laid 2 px off, every point still has a feature within reach; off the field, none counts.
+        assert_eq!(holes(&eye, &map, &Similarity { tx: 32.0, ..eye_to_map }, 8.0).0, 4 * 8);
+        assert_eq!(holes(&eye, &map, &Similarity { tx: 1000.0, ..eye_to_map }, 8.0), (0, 0));
     }
 }

@@ -8,7 +8,7 @@ use waferloc_features::{
 use waferloc_hash::{select_bases, Vote, VoteConfig, VoteStats};
 use waferloc_quadtree::Region;
 use waferloc_verify::{
-    chance_log10, explained, fit_precision, local_chance_rate, model_chance_rate, verify, Coverage, EyeFeatures,
+    chance_log10, explained, fit_precision, holes, local_chance_rate, model_chance_rate, verify, Coverage, EyeFeatures,
     Hypothesis, MapPoints, Similarity, VerifyConfig,
 };
 
@@ -989,7 +989,7 @@ impl<'m> Localizer<'m> {
         };
         let may_settle = *best.may_settle.get_or_insert_with(|| {
             let t = &best.hypothesis.transform;
-            let (holes, inside) = holes(eye, &self.map.points_near(t, eye.field()).0, t);
+            let (holes, inside) = holes(eye, &self.map.points_near(t, eye.field()).0, t, HOLE_BORDER_PX);
             holes as f64 <= HOLE_SHARE * inside as f64
         });
         if !may_settle {
@@ -1233,22 +1233,6 @@ const SETTLE_REACH: f64 = 2.0;
 /// … and the features only the rival explains must be likelier than this (log10) by accident.
 const RIVAL_ACCIDENT_LOG10: f64 = -2.0;
 
-/// Of `map_points` (map px) that `eye_to_map` lays inside the eye-point's field, at least
-/// [`HOLE_BORDER_PX`] from its sides, how many land where the eye-point has no feature within
-/// reach of matching (5 px), and of how many.
-fn holes(eye: &EyeFeatures, map_points: &[[f64; 2]], eye_to_map: &Similarity) -> (usize, usize) {
-    let Some(to_eye) = eye_to_map.inverse() else { return (0, 0) };
-    let (w, h) = (eye.field().0 as f64, eye.field().1 as f64);
-    let b = HOLE_BORDER_PX;
-    let inside: Vec<[f64; 2]> = map_points
-        .iter()
-        .map(|&m| to_eye.apply(m))
-        .filter(|q| q[0] >= b && q[1] >= b && q[0] <= w - b && q[1] <= h - b)
-        .collect();
-    let holes = inside.iter().filter(|&&q| eye.nearest_within_reach(q).is_none()).count();
-    (holes, inside.len())
-}
-
 /// [`holes`] reads only map points this far inside the field, eye px: the detector finds no
 /// corner within a few px of the border.
 const HOLE_BORDER_PX: f64 = 8.0;
@@ -1276,29 +1260,4 @@ fn eye_center(field: (u32, u32)) -> [f64; 2] {
 fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
     let (dx, dy) = (a[0] - b[0], a[1] - b[1]);
     (dx * dx + dy * dy).sqrt()
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn holes_are_the_map_points_laid_where_the_eye_point_shows_nothing() {
-        // Features every 10 px over the left half of a 100-px field; map points every 10 px over
-        // all of it, moved (30, 40) on the map.
-        let grid = |x_end: f64| -> Vec<[f64; 2]> {
-            (0..10)
-                .flat_map(|j| (0..10).map(move |i| [5.0 + 10.0 * i as f64, 5.0 + 10.0 * j as f64]))
-                .filter(|p| p[0] < x_end)
-                .collect()
-        };
-        let eye = EyeFeatures::new(grid(50.0), (100, 100)).unwrap();
-        let eye_to_map = Similarity { a: 1.0, b: 0.0, tx: 30.0, ty: 40.0 };
-        let map: Vec<[f64; 2]> = grid(100.0).iter().map(|&p| eye_to_map.apply(p)).collect();
-        // 8 × 8 points lie inside the border (x and y from 15 to 85); those with x ≥ 55 are holes.
-        assert_eq!(holes(&eye, &map, &eye_to_map), (4 * 8, 8 * 8));
-        // Laid 2 px off, every point still has a feature within reach; off the field, none counts.
-        assert_eq!(holes(&eye, &map, &Similarity { tx: 32.0, ..eye_to_map }).0, 4 * 8);
-        assert_eq!(holes(&eye, &map, &Similarity { tx: 1000.0, ..eye_to_map }), (0, 0));
-    }
 }
