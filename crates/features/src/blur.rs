@@ -36,20 +36,23 @@ pub fn blur_sigma_px(img: &GrayImage) -> Option<f32> {
     }
     let inner = gradient2(&separable_blur(img.pixels(), w, h, &gaussian_kernel(INNER_PX)), w, h);
     let outer = gradient2(&separable_blur(img.pixels(), w, h, &gaussian_kernel(OUTER_PX)), w, h);
-    // Ridges of the inner gradient: maxima along x or y, 4 px from the border.
+    // Ridges of the inner gradient: maxima along x or y, 4 px from the border. Each row's are
+    // gathered without a branch per pixel (over noise, a pixel is a ridge at random), then kept.
     let mut ridges: Vec<(f32, usize)> = Vec::new();
+    let mut row_ridges = vec![(0f32, 0usize); w];
     for y in 4..h - 4 {
         let (up, row, down) =
             (&inner[(y - 1) * w..y * w], &inner[y * w..(y + 1) * w], &inner[(y + 1) * w..(y + 2) * w]);
         let outer_row = &outer[y * w..(y + 1) * w];
+        let mut n = 0;
         for x in 4..w - 4 {
             let m = row[x];
-            let across_x = m >= row[x - 1] && m > row[x + 1];
-            let across_y = m >= up[x] && m > down[x];
-            if m > 0.0 && (across_x || across_y) && outer_row[x] > 0.0 {
-                ridges.push((m, y * w + x));
-            }
+            let across_x = (m >= row[x - 1]) & (m > row[x + 1]);
+            let across_y = (m >= up[x]) & (m > down[x]);
+            row_ridges[n] = (m, y * w + x);
+            n += ((m > 0.0) & (across_x | across_y) & (outer_row[x] > 0.0)) as usize;
         }
+        ridges.extend_from_slice(&row_ridges[..n]);
     }
     if ridges.len() < MIN_RIDGES {
         return None;

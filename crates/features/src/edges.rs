@@ -91,21 +91,20 @@ struct Ridges {
 }
 
 /// The step, in pixels along x and y, from a pixel with gradient `(gx, gy)` to its neighbour
-/// across the edge: along the nearest of four directions.
+/// across the edge: along the nearest of four directions, `(1, 0)`, `(0, 1)`, `(1, 1)` or
+/// `(−1, 1)`. Without branches: over noise the direction is random from pixel to pixel, and a
+/// chain of four-way branches mispredicts at most of them.
 #[inline]
 fn step_across(gx: f32, gy: f32) -> (isize, isize) {
     // tan 22.5°: beyond it on either side of an axis, the gradient is nearer a diagonal.
     const TAN_22_5: f32 = 0.414_213_56;
     let (ax, ay) = (gx.abs(), gy.abs());
-    if ay <= TAN_22_5 * ax {
-        (1, 0)
-    } else if ax <= TAN_22_5 * ay {
-        (0, 1)
-    } else if (gx > 0.0) == (gy > 0.0) {
-        (1, 1)
-    } else {
-        (-1, 1)
-    }
+    let along_x = ay <= TAN_22_5 * ax;
+    let along_y = !along_x & (ax <= TAN_22_5 * ay);
+    let diagonal = !along_x & !along_y;
+    // +1 where the diagonal runs down and to the right (gx, gy of one sign), else −1.
+    let diagonal_sign = 2 * (((gx > 0.0) == (gy > 0.0)) as isize) - 1;
+    (along_x as isize + diagonal as isize * diagonal_sign, !along_x as isize)
 }
 
 impl Ridges {
@@ -128,19 +127,20 @@ impl Ridges {
         }
         let mut ridge2 = Plane::zeroed(w * h);
         for y in (2..h.saturating_sub(2)).filter(|_| w >= 5) {
-            let (up, row, down) = (&m2[(y - 1) * w..y * w], &m2[y * w..(y + 1) * w], &m2[(y + 1) * w..(y + 2) * w]);
+            // The rows above, at and below; pixel x of this row is `w + x` in it.
+            let rows = &m2[(y - 1) * w..(y + 2) * w];
             let (gxr, gyr) = (&gx[y * w..(y + 1) * w], &gy[y * w..(y + 1) * w]);
             let out = &mut ridge2[y * w..(y + 1) * w];
             for x in 2..w - 2 {
                 // The neighbours before and after along the step across the edge: in this row
                 // when the step runs along it, else in the rows above and below.
                 let (sx, sy) = step_across(gxr[x], gyr[x]);
-                let (before_row, after_row) = if sy == 0 { (row, row) } else { (up, down) };
-                let (before, after) = (before_row[x.wrapping_add_signed(-sx)], after_row[x.wrapping_add_signed(sx)]);
-                let m = row[x];
-                if m > 0.0 && m >= before && m > after {
-                    out[x] = m;
-                }
+                let step = sy * w as isize + sx;
+                let at = (w + x) as isize;
+                let (before, after) = (rows[(at - step) as usize], rows[(at + step) as usize]);
+                let m = rows[w + x];
+                let ridge = (m > 0.0) & (m >= before) & (m > after);
+                out[x] = if ridge { m } else { 0.0 };
             }
         }
         Self { width: w, gx, gy, m2, ridge2 }
