@@ -149,14 +149,23 @@ struct Fields {
 fn fields(img: &GrayImage, cfg: &DetectorConfig) -> Fields {
     let (w, h) = (img.width() as usize, img.height() as usize);
     let smooth = separable_blur(img.pixels(), w, h, &gaussian_kernel(cfg.derivative_sigma_px));
+    // Central differences, one-sided at the borders (the neighbour outside clamped to the
+    // pixel itself): row by row over slices, so that the loops vectorise.
     let mut gx = Plane::zeroed(w * h);
     let mut gy = Plane::zeroed(w * h);
     for y in 0..h {
         let (ym, yp) = (y.saturating_sub(1), (y + 1).min(h - 1));
-        for x in 0..w {
-            let (xm, xp) = (x.saturating_sub(1), (x + 1).min(w - 1));
-            gx[y * w + x] = (smooth[y * w + xp] - smooth[y * w + xm]) * 0.5;
-            gy[y * w + x] = (smooth[yp * w + x] - smooth[ym * w + x]) * 0.5;
+        let (row, up, down) =
+            (&smooth[y * w..(y + 1) * w], &smooth[ym * w..(ym + 1) * w], &smooth[yp * w..(yp + 1) * w]);
+        let gxr = &mut gx[y * w..(y + 1) * w];
+        for x in [0, w - 1] {
+            gxr[x] = (row[(x + 1).min(w - 1)] - row[x.saturating_sub(1)]) * 0.5;
+        }
+        for ((g, &after), &before) in gxr[1..w.max(2) - 1].iter_mut().zip(&row[2.min(w)..]).zip(row) {
+            *g = (after - before) * 0.5;
+        }
+        for ((g, &d), &u) in gy[y * w..(y + 1) * w].iter_mut().zip(down).zip(up) {
+            *g = (d - u) * 0.5;
         }
     }
     let kernel = gaussian_kernel(cfg.integration_sigma_px);
@@ -167,11 +176,15 @@ fn fields(img: &GrayImage, cfg: &DetectorConfig) -> Fields {
     // The noise floor: a low percentile of the gradient energy is what flat areas show.
     let floor = cfg.noise_floor_factor * flat_level(&trace) + 1e-12;
     let local = box_mean(&trace, w, h, cfg.normalization_radius_px as usize);
-    let response = (0..w * h)
-        .map(|i| {
-            let (a, b, c) = (sxx[i], syy[i], sxy[i]);
+    // Over zipped slices, without an index per plane, so that the loop vectorises.
+    let response = sxx
+        .iter()
+        .zip(syy.iter())
+        .zip(sxy.iter())
+        .zip(local.iter())
+        .map(|(((&a, &b), &c), &l)| {
             let lmin = 0.5 * (a + b - ((a - b) * (a - b) + 4.0 * c * c).sqrt());
-            lmin / (local[i] + floor)
+            lmin / (l + floor)
         })
         .collect();
     let (mut c4, mut s4) = (Plane::zeroed(w * h), Plane::zeroed(w * h));
