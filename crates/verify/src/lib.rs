@@ -398,7 +398,7 @@ pub fn verify(
     let map = map.points;
     let gate = |t: &Similarity| Gate {
         map_dirs: dirs,
-        rotation: t.b.atan2(t.a),
+        rotation: t.angle(),
         tolerance: cfg.direction_tolerance_deg.to_radians(),
     };
     let to_eye = initial.inverse()?;
@@ -532,7 +532,7 @@ pub fn explained(
     let Some(to_eye) = transform.inverse() else { return flags };
     let gate = Gate {
         map_dirs: map.directions,
-        rotation: to_eye.b.atan2(to_eye.a),
+        rotation: to_eye.angle(),
         tolerance: cfg.direction_tolerance_deg.to_radians(),
     };
     let projected = project(map.points, &to_eye, eye.field, cfg.border_px);
@@ -576,7 +576,7 @@ pub fn local_chance_rate(eye: &EyeFeatures, map: MapPoints, transform: &Similari
     let Some(to_eye) = transform.inverse() else { return 1.0 };
     let gate = Gate {
         map_dirs: map.directions,
-        rotation: to_eye.b.atan2(to_eye.a),
+        rotation: to_eye.angle(),
         tolerance: cfg.direction_tolerance_deg.to_radians(),
     };
     let (mut matched, mut tested) = (0usize, 0usize);

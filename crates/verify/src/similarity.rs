@@ -39,9 +39,14 @@ impl Similarity {
         self.a.hypot(self.b)
     }
 
+    /// Angle, radians in `(-π, π]`.
+    pub fn angle(&self) -> f64 {
+        self.b.atan2(self.a)
+    }
+
     /// Angle, degrees in `(-180, 180]`.
     pub fn angle_deg(&self) -> f64 {
-        self.b.atan2(self.a).to_degrees()
+        self.angle().to_degrees()
     }
 
     /// The inverse; `None` for a degenerate (zero-scale) transform.

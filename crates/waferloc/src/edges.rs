@@ -103,7 +103,7 @@ impl EyeEdges {
         let mut t = *eye_to_map;
         let mut used = 0;
         for tol in REFINE_TOLERANCES_PX {
-            let turn = t.b.atan2(t.a);
+            let turn = t.angle();
             let reach = tol * t.scale();
             let (mut src, mut on, mut normals) = (Vec::new(), Vec::new(), Vec::new());
             for ((p, _), &o) in self.test.iter().zip(&self.test_orientations) {
@@ -214,7 +214,7 @@ const ARM_PX: f64 = 3.0;
 /// are not capped. A corner without a bisector is never shown.
 pub(crate) fn corners_on_edges(raster: &EdgeRaster, eye: &EyeFeatures, eye_to_map: &Similarity) -> Vec<bool> {
     use std::f64::consts::{FRAC_PI_2, FRAC_PI_4};
-    let turn = eye_to_map.b.atan2(eye_to_map.a);
+    let turn = eye_to_map.angle();
     let reach = ARM_PX * eye_to_map.scale();
     let arm_shown = |m: [f64; 2], along: f64| {
         let p = [m[0] + reach * along.cos(), m[1] + reach * along.sin()];
@@ -248,7 +248,7 @@ fn agreeing(
     eye_to_map: &Similarity,
     to_beat: usize,
 ) -> Option<usize> {
-    let turn = (eye_to_map.b.atan2(eye_to_map.a) / std::f64::consts::PI * ORIENTATION_BINS as f64) as f32;
+    let turn = (eye_to_map.angle() / std::f64::consts::PI * ORIENTATION_BINS as f64) as f32;
     let mut count = 0;
     for (left, (p, x)) in (1..=samples.len()).rev().zip(samples) {
         if count + left <= to_beat {

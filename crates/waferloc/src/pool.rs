@@ -50,7 +50,7 @@ impl PosePool {
     pub fn push(&mut self, entry: PoolEntry) {
         let id = self.entries.len() as u32;
         self.cells.entry(Self::cell(entry.center)).or_default().push(id);
-        self.angle.push(entry.initial.b.atan2(entry.initial.a));
+        self.angle.push(entry.initial.angle());
         self.log_scale.push(entry.initial.scale().ln());
         self.entries.push(entry);
     }
