@@ -684,11 +684,9 @@ impl HashIndex {
         if filter.is_empty() {
             return;
         }
-        let bins = self.view();
-        let mut tally = TALLY.with(|t| t.take());
-        tally.prepare(self.bases.len());
-        let mut scratch: Vec<u32> = Vec::new();
-        let mut voters = 0u32;
+        // Every voter's bins first, then all their ids at once (`BinsView::gather`), then the
+        // count, voter by voter as the bins came.
+        let (mut near, mut voter_ends): (Vec<u32>, Vec<usize>) = (Vec::new(), Vec::new());
         for (k, q) in eye.iter().enumerate() {
             if k == e1 || k == e2 {
                 continue;
@@ -698,21 +696,22 @@ impl HashIndex {
             if dx * dx + dy * dy > (reach * 1.02).powi(2) {
                 continue;
             }
-            if voters == Tally::MAX_VOTERS {
+            if voter_ends.len() == Tally::MAX_VOTERS as usize {
                 break;
             }
-            voters += 1;
             let w = frame.coords(qp);
             let r = cfg.voting_k * voting_sigma(w, cfg.feature_sigma_px, frame.length);
             let class = corner_class(q.bisector as f64, frame.angle, phi);
-            stats.bins += self.keys.for_each_bin_near(w, r, phi, dphi, |bin| {
-                let bin = self.keys.with_class(bin, class);
-                bins.read(bin as usize, Some(filter), &mut scratch, |run| {
-                    stats.entries += run.len() as u64;
-                    tally.count(run, voters);
-                });
-            }) as u64;
+            stats.bins +=
+                self.keys.for_each_bin_near(w, r, phi, dphi, |bin| near.push(self.keys.with_class(bin, class))) as u64;
+            voter_ends.push(near.len());
         }
+        let (mut ids, mut ends) = (Vec::new(), Vec::with_capacity(near.len()));
+        self.view().gather(&near, Some(filter), &mut ids, &mut ends);
+        stats.entries += ids.len() as u64;
+        let mut tally = TALLY.with(|t| t.take());
+        tally.prepare(self.bases.len());
+        tally.count_bins(&ids, &ends, &voter_ends);
         let mut best: Vec<Vote> = Vec::new();
         tally.drain(|basis, votes| {
             if votes >= cfg.min_votes {
@@ -794,6 +793,20 @@ impl Tally {
                 }
                 *m = (point << 16) | ((*m & 0xffff) + 1);
             }
+        }
+    }
+
+    /// Counts the votes of gathered bins: bin `n`'s ids are `ids[ends[n - 1]..ends[n]]`, and
+    /// the bins of voter `v` (0-based) end where `voter_ends[v]` says.
+    fn count_bins(&mut self, ids: &[u32], ends: &[u32], voter_ends: &[usize]) {
+        let (mut voter, mut start) = (0, 0);
+        for (n, &end) in ends.iter().enumerate() {
+            while voter_ends.get(voter).is_some_and(|&e| e <= n) {
+                voter += 1;
+            }
+            let end = (end as usize).clamp(start, ids.len());
+            self.count(ids.get(start..end).unwrap_or_default(), voter as u32 + 1);
+            start = end;
         }
     }
 

@@ -113,10 +113,12 @@ fn window(codes: &[u8], pos: u64) -> u64 {
 
 /// Appends the `count` ids of a block — `first`, then the Rice-coded gaps (parameter `k`)
 /// from byte `offset` of `codes` on: the `count − 1` low parts of `k` bits, then the unary
-/// parts — to `out`. A damaged code stops early: at the end of the code, or where an id would
-/// pass `u32::MAX`.
-fn decode_block(codes: &[u8], offset: u32, first: u32, count: usize, k: u32, out: &mut Vec<u32>) {
-    if count == 0 {
+/// parts — to `out`, those below `until`: the ids are ascending, so decoding stops at the first
+/// that is not. A damaged code stops early too: at the end of the code, or where an id would pass
+/// `u32::MAX`.
+fn decode_block(codes: &[u8], offset: u32, first: u32, count: usize, k: u32, until: u64, out: &mut Vec<u32>) {
+    let until = until.min(u32::MAX as u64 + 1);
+    if count == 0 || first as u64 >= until {
         return;
     }
     out.push(first);
@@ -150,7 +152,7 @@ fn decode_block(codes: &[u8], offset: u32, first: u32, count: usize, k: u32, out
         }
         let r = window(codes, low + i * k as u64) & mask;
         id += (q << k) | r;
-        if upos > end || id > u32::MAX as u64 {
+        if upos > end || id >= until {
             return;
         }
         out.push(id as u32);
@@ -255,11 +257,12 @@ impl PackedBins {
         self.bins.len() * std::mem::size_of::<BinHead>() + self.blocks.len() * std::mem::size_of::<BlockHead>()
     }
 
-    /// Appends the ids of block `j` (of `bin`, whose ids from this block on number `left`).
-    fn block(&self, codes: &[u8], bin: &BinHead, j: usize, left: usize, out: &mut Vec<u32>) {
+    /// Appends the ids below `until` of block `j` (of `bin`, whose ids from this block on
+    /// number `left`).
+    fn block(&self, codes: &[u8], bin: &BinHead, j: usize, left: usize, until: u64, out: &mut Vec<u32>) {
         let head = if j == bin.first_block as usize { Some(&bin.first) } else { self.blocks.get(j) };
         if let Some(h) = head {
-            decode_block(codes, h.offset, h.id, left.min(BLOCK), bin.k(), out);
+            decode_block(codes, h.offset, h.id, left.min(BLOCK), bin.k(), until, out);
         }
     }
 
@@ -269,7 +272,7 @@ impl PackedBins {
         let (j0, n) = (bin.first_block as usize, bin.count());
         out.reserve(n);
         for (i, j) in (j0..j0 + n.div_ceil(BLOCK)).enumerate() {
-            self.block(codes, bin, j, n - i * BLOCK, out);
+            self.block(codes, bin, j, n - i * BLOCK, u64::MAX, out);
         }
     }
 
@@ -278,22 +281,79 @@ impl PackedBins {
     /// decoded once, however many ranges it serves.
     pub(crate) fn decode_ranges(&self, codes: &[u8], b: usize, ranges: &[std::ops::Range<u32>], out: &mut Vec<u32>) {
         let Some(bin) = self.bins.get(b) else { return };
-        let (j0, n) = (bin.first_block as usize, bin.count());
-        let heads = self.blocks.get(j0..j0 + n.div_ceil(BLOCK)).unwrap_or_default();
         let mut next = 0;
+        // No block is decoded past the last range.
+        let until = ranges.last().map_or(0, |r| r.end as u64);
         for r in ranges {
-            // From the last block that starts below the range (ids may repeat across a block
-            // boundary) to the last that starts inside it; blocks decoded for an earlier range
-            // are not decoded again.
-            let from = heads.partition_point(|h| h.id < r.start).saturating_sub(1).max(next);
-            let to = heads.partition_point(|h| h.id < r.end);
-            for i in from..to {
+            // Blocks decoded for an earlier range are not decoded again.
+            let (from, to) = self.blocks_for(bin, r);
+            for i in from.max(next)..to {
                 let start = out.len();
-                self.block(codes, bin, j0 + i, n - i * BLOCK, out);
+                self.block_of(codes, bin, i, until, out);
                 keep_in(out, start, ranges);
             }
             next = next.max(to);
         }
+    }
+
+    /// [`Self::decode_ranges`] of one range for each of `bins` in turn, appending to `ids` and
+    /// after each bin the length of `ids` to `ends`. In passes over all the bins, so that the
+    /// waits of each pass's look-ups, independent of one another, overlap: the bins' heads, then
+    /// the block heads' search, then the first byte of each stream of each bin's first block,
+    /// then the decoding.
+    pub(crate) fn decode_range_each(
+        &self,
+        codes: &[u8],
+        bins: &[u32],
+        range: &std::ops::Range<u32>,
+        ids: &mut Vec<u32>,
+        ends: &mut Vec<u32>,
+    ) {
+        let heads: Vec<BinHead> =
+            bins.iter().map(|&b| self.bins.get(b as usize).copied().unwrap_or_default()).collect();
+        let spans: Vec<(usize, usize)> = heads.iter().map(|bin| self.blocks_for(bin, range)).collect();
+        let warm = heads.iter().zip(&spans).filter(|(_, (from, to))| from < to).fold(0u8, |x, (bin, &(from, _))| {
+            let (at, unary) = self.streams(bin, from);
+            x ^ codes.get(at).copied().unwrap_or(0) ^ codes.get(unary).copied().unwrap_or(0)
+        });
+        std::hint::black_box(warm);
+        let ranges = std::slice::from_ref(range);
+        for (bin, &(from, to)) in heads.iter().zip(&spans) {
+            for i in from..to {
+                let start = ids.len();
+                self.block_of(codes, bin, i, range.end as u64, ids);
+                keep_in(ids, start, ranges);
+            }
+            ends.push(ids.len() as u32);
+        }
+    }
+
+    /// The blocks of `bin` (numbered from its first) that may hold ids of `r`: from the last
+    /// block that starts below the range (ids may repeat across a block boundary) to the last
+    /// that starts inside it. A bin of one block needs no look-up beyond its head.
+    fn blocks_for(&self, bin: &BinHead, r: &std::ops::Range<u32>) -> (usize, usize) {
+        let blocks = bin.count().div_ceil(BLOCK);
+        if blocks <= 1 {
+            return (0, (blocks == 1 && bin.first.id < r.end) as usize);
+        }
+        let j0 = bin.first_block as usize;
+        let heads = self.blocks.get(j0..j0 + blocks).unwrap_or_default();
+        (heads.partition_point(|h| h.id < r.start).saturating_sub(1), heads.partition_point(|h| h.id < r.end))
+    }
+
+    /// Appends the ids below `until` of the `i`-th block of `bin`.
+    fn block_of(&self, codes: &[u8], bin: &BinHead, i: usize, until: u64, out: &mut Vec<u32>) {
+        self.block(codes, bin, bin.first_block as usize + i, bin.count().saturating_sub(i * BLOCK), until, out);
+    }
+
+    /// Where the `i`-th block of `bin` has its code: the bytes its low bits and its unary parts
+    /// start at.
+    fn streams(&self, bin: &BinHead, i: usize) -> (usize, usize) {
+        let j = bin.first_block as usize + i;
+        let head = if i == 0 { Some(&bin.first) } else { self.blocks.get(j) };
+        let at = head.map_or(0, |h| h.offset as usize);
+        let count = bin.count().saturating_sub(i * BLOCK).min(BLOCK);
+        (at, at + (count.saturating_sub(1) * bin.k() as usize) / 8)
     }
 
     /// Checks the table against a code of `code_len` bytes and `ids` possible ids: every bin's
@@ -372,9 +432,15 @@ impl PlainBins {
     }
 
     fn run(&self, b: usize) -> &[u32] {
+        let (s, e) = self.bounds(b);
+        self.entries.get(s as usize..e as usize).unwrap_or_default()
+    }
+
+    /// Where bin `b`'s run starts and ends in the entries (empty past the last bin).
+    fn bounds(&self, b: usize) -> (u32, u32) {
         match (self.start.get(b), self.start.get(b + 1)) {
-            (Some(&s), Some(&e)) => self.entries.get(s as usize..e as usize).unwrap_or_default(),
-            _ => &[],
+            (Some(&s), Some(&e)) => (s, e),
+            _ => (0, 0),
         }
     }
 }
@@ -389,6 +455,50 @@ pub(crate) enum BinsView<'a> {
 }
 
 impl BinsView<'_> {
+    /// Appends the ids of each of `bins` in turn that lie in `ranges` (all of them for `None`)
+    /// to `ids`, and after each bin the length of `ids` to `ends`: bin `n`'s ids are
+    /// `ids[ends[n - 1]..ends[n]]`.
+    ///
+    /// Plain words of one range, a vote's case, are read in passes over all the bins: every
+    /// bin's bounds, then a word in the middle of each run, then each run's search for the range,
+    /// then the copy. Each pass's look-ups are independent of one another, so their waits for
+    /// memory overlap, where bin after bin they would come one after the other (a vote × 0.6 on
+    /// the standard map, BENCHMARKS "Votes that wait for memory together").
+    pub(crate) fn gather(
+        &self,
+        bins: &[u32],
+        ranges: Option<&[std::ops::Range<u32>]>,
+        ids: &mut Vec<u32>,
+        ends: &mut Vec<u32>,
+    ) {
+        match (self, ranges) {
+            (Self::Plain(p), Some([range])) => {
+                let mut bounds: Vec<(u32, u32)> = bins.iter().map(|&b| p.bounds(b as usize)).collect();
+                let warm =
+                    bounds.iter().fold(0, |x, &(s, e)| x ^ p.entries.get(((s + e) / 2) as usize).copied().unwrap_or(0));
+                std::hint::black_box(warm);
+                for b in bounds.iter_mut() {
+                    let run = p.entries.get(b.0 as usize..b.1 as usize).unwrap_or_default();
+                    let (i, j) =
+                        (run.partition_point(|&id| id < range.start), run.partition_point(|&id| id < range.end));
+                    *b = (b.0 + i as u32, b.0 + j.max(i) as u32);
+                }
+                for &(s, e) in &bounds {
+                    ids.extend_from_slice(p.entries.get(s as usize..e as usize).unwrap_or_default());
+                    ends.push(ids.len() as u32);
+                }
+            }
+            (Self::Packed(p, codes), Some([range])) => p.decode_range_each(codes, bins, range, ids, ends),
+            _ => {
+                let mut scratch = Vec::new();
+                for &b in bins {
+                    self.read(b as usize, ranges, &mut scratch, |run| ids.extend_from_slice(run));
+                    ends.push(ids.len() as u32);
+                }
+            }
+        }
+    }
+
     /// Hands bin `b`'s ids, or those that lie in any of `ranges` (ascending, disjoint), to `f`
     /// in runs: plain words where they lie, the code decoded into `scratch` (cleared first).
     pub(crate) fn read(
@@ -496,6 +606,30 @@ mod tests {
                 prop_assert_eq!(collect(&a, bin, Some(&ranges)), collect(&b, bin, Some(&ranges)));
                 prop_assert_eq!(collect(&a, bin, Some(&ranges[..1])), collect(&b, bin, Some(&ranges[..1])));
                 prop_assert_eq!(collect(&a, bin, None), collect(&b, bin, None));
+            }
+        }
+
+        /// Gathering many bins at once gives each bin's ids as reading it alone does, in both
+        /// views, for one range (a vote's case, read in passes), several, or none; bins past
+        /// the table read empty.
+        #[test]
+        fn gathered_bins_read_as_one_by_one(bins in bins(), order in prop::collection::vec(0u32..14, 0..40), lo in 0u32..50_000_000, len in 0u32..20_000_000) {
+            let (p, codes) = packed(&bins);
+            let plain = PlainBins::unpack_if_small(&p, &codes).unwrap();
+            let ranges = [lo..lo.saturating_add(len), lo.saturating_add(len).saturating_add(7)..u32::MAX];
+            for view in [BinsView::Packed(&p, &codes), BinsView::Plain(&plain)] {
+                for ranges in [Some(&ranges[..1]), Some(&ranges[..]), None] {
+                    let (mut ids, mut ends) = (Vec::new(), Vec::new());
+                    view.gather(&order, ranges, &mut ids, &mut ends);
+                    prop_assert_eq!(ends.len(), order.len());
+                    let mut start = 0;
+                    for (&bin, &end) in order.iter().zip(&ends) {
+                        let (mut want, mut scratch) = (Vec::new(), Vec::new());
+                        view.read(bin as usize, ranges, &mut scratch, |run| want.extend_from_slice(run));
+                        prop_assert_eq!(&ids[start..end as usize], &want[..]);
+                        start = end as usize;
+                    }
+                }
             }
         }
 
