@@ -462,8 +462,8 @@ impl BinsView<'_> {
     /// Plain words of one range, a vote's case, are read in passes over all the bins: every
     /// bin's bounds, then a word in the middle of each run, then each run's search for the range,
     /// then the copy. Each pass's look-ups are independent of one another, so their waits for
-    /// memory overlap, where bin after bin they would come one after the other (a vote × 0.6 on
-    /// the standard map, BENCHMARKS "Votes that wait for memory together").
+    /// memory overlap, where bin after bin they would come one after the other (a vote's own time
+    /// × 0.62–0.65 on the standard map: BENCHMARKS, "Votes that wait for memory together").
     pub(crate) fn gather(
         &self,
         bins: &[u32],
