@@ -171,6 +171,12 @@ fn best_k(gaps: &[u32]) -> u32 {
     (guess.saturating_sub(1)..=(guess + 1).min(31)).min_by_key(|&k| cost(k)).unwrap_or(guess.min(31))
 }
 
+/// Where the ids of `range` lie in `run` (ascending): two binary searches.
+fn span_of(run: &[u32], range: std::ops::Range<u32>) -> std::ops::Range<usize> {
+    let (i, j) = (run.partition_point(|&id| id < range.start), run.partition_point(|&id| id < range.end));
+    i..j.max(i)
+}
+
 /// Keeps of `out[start..]` (ascending) the ids that lie in one of `ranges` (ascending, disjoint).
 fn keep_in(out: &mut Vec<u32>, start: usize, ranges: &[std::ops::Range<u32>]) {
     let Some(&first) = out.get(start) else { return };
@@ -474,14 +480,11 @@ impl BinsView<'_> {
         match (self, ranges) {
             (Self::Plain(p), Some([range])) => {
                 let mut bounds: Vec<(u32, u32)> = bins.iter().map(|&b| p.bounds(b as usize)).collect();
-                let warm =
-                    bounds.iter().fold(0, |x, &(s, e)| x ^ p.entries.get(((s + e) / 2) as usize).copied().unwrap_or(0));
-                std::hint::black_box(warm);
+                let middle = |&(s, e): &(u32, u32)| p.entries.get((s as usize + e as usize) / 2).copied().unwrap_or(0);
+                std::hint::black_box(bounds.iter().fold(0, |x, b| x ^ middle(b)));
                 for b in bounds.iter_mut() {
-                    let run = p.entries.get(b.0 as usize..b.1 as usize).unwrap_or_default();
-                    let (i, j) =
-                        (run.partition_point(|&id| id < range.start), run.partition_point(|&id| id < range.end));
-                    *b = (b.0 + i as u32, b.0 + j.max(i) as u32);
+                    let span = span_of(p.entries.get(b.0 as usize..b.1 as usize).unwrap_or_default(), range.clone());
+                    *b = (b.0 + span.start as u32, b.0 + span.end as u32);
                 }
                 for &(s, e) in &bounds {
                     ids.extend_from_slice(p.entries.get(s as usize..e as usize).unwrap_or_default());
@@ -513,8 +516,7 @@ impl BinsView<'_> {
             (Self::Plain(p), Some(ranges)) => {
                 let run = p.run(b);
                 let (Some(first), Some(last)) = (ranges.first(), ranges.last()) else { return };
-                let (i, j) = (run.partition_point(|&id| id < first.start), run.partition_point(|&id| id < last.end));
-                let span = &run[i..j.max(i)];
+                let span = &run[span_of(run, first.start..last.end)];
                 if ranges.len() == 1 {
                     f(span);
                     return;
