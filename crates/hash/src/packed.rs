@@ -263,22 +263,47 @@ impl PackedBins {
         self.bins.len() * std::mem::size_of::<BinHead>() + self.blocks.len() * std::mem::size_of::<BlockHead>()
     }
 
-    /// Appends the ids below `until` of block `j` (of `bin`, whose ids from this block on
-    /// number `left`).
-    fn block(&self, codes: &[u8], bin: &BinHead, j: usize, left: usize, until: u64, out: &mut Vec<u32>) {
-        let head = if j == bin.first_block as usize { Some(&bin.first) } else { self.blocks.get(j) };
-        if let Some(h) = head {
+    /// The head of the `i`-th block of `bin`: the copy in the bin's own head for the first.
+    fn block_head<'a>(&'a self, bin: &'a BinHead, i: usize) -> Option<&'a BlockHead> {
+        if i == 0 {
+            Some(&bin.first)
+        } else {
+            self.blocks.get(bin.first_block as usize + i)
+        }
+    }
+
+    /// Appends the ids below `until` of the `i`-th block of `bin`.
+    fn block_of(&self, codes: &[u8], bin: &BinHead, i: usize, until: u64, out: &mut Vec<u32>) {
+        if let Some(h) = self.block_head(bin, i) {
+            let left = bin.count().saturating_sub(i * BLOCK);
             decode_block(codes, h.offset, h.id, left.min(BLOCK), bin.k(), until, out);
+        }
+    }
+
+    /// Appends the ids of blocks `blocks` of `bin` that lie in one of `ranges` (ascending,
+    /// disjoint), decoding none past the last range.
+    fn decode_blocks(
+        &self,
+        codes: &[u8],
+        bin: &BinHead,
+        blocks: std::ops::Range<usize>,
+        ranges: &[std::ops::Range<u32>],
+        out: &mut Vec<u32>,
+    ) {
+        let until = ranges.last().map_or(0, |r| r.end as u64);
+        for i in blocks {
+            let start = out.len();
+            self.block_of(codes, bin, i, until, out);
+            keep_in(out, start, ranges);
         }
     }
 
     /// Appends bin `b`'s ids to `out`.
     pub(crate) fn decode(&self, codes: &[u8], b: usize, out: &mut Vec<u32>) {
         let Some(bin) = self.bins.get(b) else { return };
-        let (j0, n) = (bin.first_block as usize, bin.count());
-        out.reserve(n);
-        for (i, j) in (j0..j0 + n.div_ceil(BLOCK)).enumerate() {
-            self.block(codes, bin, j, n - i * BLOCK, u64::MAX, out);
+        out.reserve(bin.count());
+        for i in 0..bin.count().div_ceil(BLOCK) {
+            self.block_of(codes, bin, i, u64::MAX, out);
         }
     }
 
@@ -288,16 +313,10 @@ impl PackedBins {
     pub(crate) fn decode_ranges(&self, codes: &[u8], b: usize, ranges: &[std::ops::Range<u32>], out: &mut Vec<u32>) {
         let Some(bin) = self.bins.get(b) else { return };
         let mut next = 0;
-        // No block is decoded past the last range.
-        let until = ranges.last().map_or(0, |r| r.end as u64);
         for r in ranges {
             // Blocks decoded for an earlier range are not decoded again.
             let (from, to) = self.blocks_for(bin, r);
-            for i in from.max(next)..to {
-                let start = out.len();
-                self.block_of(codes, bin, i, until, out);
-                keep_in(out, start, ranges);
-            }
+            self.decode_blocks(codes, bin, from.max(next)..to, ranges, out);
             next = next.max(to);
         }
     }
@@ -323,13 +342,8 @@ impl PackedBins {
             x ^ codes.get(at).copied().unwrap_or(0) ^ codes.get(unary).copied().unwrap_or(0)
         });
         std::hint::black_box(warm);
-        let ranges = std::slice::from_ref(range);
         for (bin, &(from, to)) in heads.iter().zip(&spans) {
-            for i in from..to {
-                let start = ids.len();
-                self.block_of(codes, bin, i, range.end as u64, ids);
-                keep_in(ids, start, ranges);
-            }
+            self.decode_blocks(codes, bin, from..to, std::slice::from_ref(range), ids);
             ends.push(ids.len() as u32);
         }
     }
@@ -347,17 +361,10 @@ impl PackedBins {
         (heads.partition_point(|h| h.id < r.start).saturating_sub(1), heads.partition_point(|h| h.id < r.end))
     }
 
-    /// Appends the ids below `until` of the `i`-th block of `bin`.
-    fn block_of(&self, codes: &[u8], bin: &BinHead, i: usize, until: u64, out: &mut Vec<u32>) {
-        self.block(codes, bin, bin.first_block as usize + i, bin.count().saturating_sub(i * BLOCK), until, out);
-    }
-
     /// Where the `i`-th block of `bin` has its code: the bytes its low bits and its unary parts
     /// start at.
     fn streams(&self, bin: &BinHead, i: usize) -> (usize, usize) {
-        let j = bin.first_block as usize + i;
-        let head = if i == 0 { Some(&bin.first) } else { self.blocks.get(j) };
-        let at = head.map_or(0, |h| h.offset as usize);
+        let at = self.block_head(bin, i).map_or(0, |h| h.offset as usize);
         let count = bin.count().saturating_sub(i * BLOCK).min(BLOCK);
         (at, at + (count.saturating_sub(1) * bin.k() as usize) / 8)
     }
