@@ -2,56 +2,128 @@
 //! structure (an array, a row of pads, a block placed twice) matches the map again; and which of
 //! a pose's inliers only repeat others by such a displacement, and so are no evidence of their own.
 
-// Tens of thousands of look-ups per decision: a fast hash (foldhash), not SipHash. Nothing here
-// depends on the maps' iteration order.
-use foldhash::{HashMap, HashMapExt};
+// Tens of thousands of look-ups per decision, over a few fields of the map: dense grids and
+// histograms, no hashing.
 
 /// Two map points this close are the same point, map px.
 pub(crate) const REPEAT_PX: f64 = 1.0;
 
-/// Points in square cells of [`BIN_PX`], for "is there a point near here?" look-ups.
+/// Points in square cells of [`CELL_PX`], for "is there a point near here?" look-ups: a dense
+/// grid over the points' bounding box, its cells column by column, so that the cells of a
+/// column around a look-up are one run of points. Meant for the points around a pose (a few
+/// fields across): the grid takes 4 bytes per cell of its box.
 pub(crate) struct PointGrid {
+    /// The points, cell by cell: column (x) by column, in a column row (y) by row, in a cell in
+    /// the order given.
     points: Vec<[f64; 2]>,
-    cells: HashMap<(i64, i64), Vec<u32>>,
+    /// Where each cell's points start in `points` (cell (x, y) at `(x − x0) · rows + y − y0`),
+    /// and the end of the last.
+    starts: Vec<u32>,
+    /// The first cell's column and row, (x0, y0).
+    origin: (i64, i64),
+    /// Columns and rows of cells.
+    cols: i64,
+    rows: i64,
 }
+
+/// The cells of [`PointGrid`], px: twice the widest radius looked up ([`BIN_PX`]), so that a
+/// look-up reads two or three cells each way.
+const CELL_PX: f64 = 4.0;
 
 impl PointGrid {
     /// `points`, in cells.
     pub fn new(points: Vec<[f64; 2]>) -> Self {
-        let mut cells: HashMap<(i64, i64), Vec<u32>> = HashMap::new();
-        for (i, &p) in points.iter().enumerate() {
-            cells.entry(Self::key(p)).or_default().push(i as u32);
+        let keys: Vec<(i64, i64)> = points.iter().map(|&p| (Self::cell_of(p[0]), Self::cell_of(p[1]))).collect();
+        let (mut lo, mut hi) = ((i64::MAX, i64::MAX), (i64::MIN, i64::MIN));
+        for &(x, y) in &keys {
+            lo = (lo.0.min(x), lo.1.min(y));
+            hi = (hi.0.max(x), hi.1.max(y));
         }
-        Self { points, cells }
+        if keys.is_empty() {
+            return Self { points, starts: vec![0], origin: (0, 0), cols: 0, rows: 0 };
+        }
+        let (cols, rows) = (hi.0 - lo.0 + 1, hi.1 - lo.1 + 1);
+        let cell = |(x, y): (i64, i64)| ((x - lo.0) * rows + (y - lo.1)) as usize;
+        // A counting sort, stable, so each cell keeps its points in the order given: each
+        // cell's count, then the end of its run, then (placing the points from the last) its
+        // start.
+        let mut starts = vec![0u32; (cols * rows) as usize + 1];
+        for &k in &keys {
+            starts[cell(k)] += 1;
+        }
+        for i in 1..starts.len() {
+            starts[i] += starts[i - 1];
+        }
+        let mut sorted = vec![[0.0; 2]; points.len()];
+        for (&k, &p) in keys.iter().zip(&points).rev() {
+            let slot = &mut starts[cell(k)];
+            *slot -= 1;
+            sorted[*slot as usize] = p;
+        }
+        Self { points: sorted, starts, origin: lo, cols, rows }
     }
 
-    fn key(p: [f64; 2]) -> (i64, i64) {
-        ((p[0] / BIN_PX).floor() as i64, (p[1] / BIN_PX).floor() as i64)
+    /// The column (of `x`) or row (of `y`) of the cell that holds a coordinate.
+    fn cell_of(c: f64) -> i64 {
+        floor_i64(c / CELL_PX)
     }
 
-    /// The point nearest `p` within `radius` (at most [`BIN_PX`], the cell size), if any.
+    /// The points whose x lies within `x0 ..= x1`, and some beside them: the columns of cells
+    /// that hold them, one more on each side.
+    fn columns(&self, x0: f64, x1: f64) -> &[[f64; 2]] {
+        let first = (Self::cell_of(x0) - 1 - self.origin.0).clamp(0, self.cols);
+        let end = (Self::cell_of(x1) + 2 - self.origin.0).clamp(first, self.cols);
+        &self.points
+            [self.starts[(first * self.rows) as usize] as usize..self.starts[(end * self.rows) as usize] as usize]
+    }
+
+    /// The point nearest `p` within `radius`, if any; of points equally near, the first in the
+    /// cells around `p`, column by column.
     pub fn nearest_within(&self, p: [f64; 2], radius: f64) -> Option<[f64; 2]> {
-        debug_assert!(radius <= BIN_PX);
-        let (cx, cy) = Self::key(p);
+        let (x0, y0) = self.origin;
+        let (xlo, xhi) = (Self::cell_of(p[0] - radius).max(x0), Self::cell_of(p[0] + radius).min(x0 + self.cols - 1));
+        let (ylo, yhi) = (Self::cell_of(p[1] - radius).max(y0), Self::cell_of(p[1] + radius).min(y0 + self.rows - 1));
+        if ylo > yhi {
+            return None;
+        }
         let mut best: Option<([f64; 2], f64)> = None;
-        for x in cx - 1..=cx + 1 {
-            for y in cy - 1..=cy + 1 {
-                for &i in self.cells.get(&(x, y)).map_or(&[][..], |v| &v[..]) {
-                    let q = self.points[i as usize];
-                    let d2 = (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2);
-                    if d2 <= radius * radius && best.is_none_or(|(_, b)| d2 < b) {
-                        best = Some((q, d2));
-                    }
+        for x in xlo..=xhi {
+            let column = (x - x0) * self.rows - y0;
+            let (s, e) = (self.starts[(column + ylo) as usize], self.starts[(column + yhi) as usize + 1]);
+            for &q in &self.points[s as usize..e as usize] {
+                let d2 = (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2);
+                if d2 <= radius * radius && best.is_none_or(|(_, b)| d2 < b) {
+                    best = Some((q, d2));
                 }
             }
         }
         best.map(|(q, _)| q)
     }
+}
 
-    /// All the points.
-    pub fn points(&self) -> &[[f64; 2]] {
-        &self.points
+/// Floats this large are whole numbers (2⁵²).
+const WHOLE: f64 = 4503599627370496.0;
+
+/// `x.floor() as i64` without a call into libm, which `floor` is on x86-64 without SSE4.1.
+fn floor_i64(x: f64) -> i64 {
+    // (`as` makes NaN 0, as it makes `NaN.floor()`.)
+    if x.is_nan() || x.abs() >= WHOLE {
+        return x as i64;
     }
+    let i = x as i64;
+    i - i64::from(x < i as f64)
+}
+
+/// `x.round() as i64` (halves away from zero) without a call into libm, which `round` is on
+/// x86-64 without SSE4.1: `x − trunc(x)` is exact for |x| < 2⁵².
+fn round_i64(x: f64) -> i64 {
+    if x.is_nan() || x.abs() >= WHOLE {
+        return x as i64;
+    }
+    let i = x as i64;
+    let f = x - i as f64;
+    // Without branches: which way a displacement rounds is a coin toss.
+    i + i64::from(f >= 0.5) - i64::from(f <= -0.5)
 }
 
 /// `d` or `−d`, whichever has y > 0 (or y = 0 and x > 0): one sign
@@ -64,33 +136,42 @@ fn one_sign(d: [f64; 2]) -> [f64; 2] {
     }
 }
 
-/// A histogram bin: its pairs and the sum of their displacements.
-type Bin = (usize, [f64; 2]);
-
 /// The `n` displacements between pairs of `points` (longer than 4 px, shorter than `reach`; d
 /// and −d alike) that recur most often, at least `floor` times each, most frequent first: counted
 /// in bins of [`BIN_PX`], each the mean of its pairs.
 pub(crate) fn frequent_displacements(points: &[[f64; 2]], reach: f64, floor: usize, n: usize) -> Vec<[f64; 2]> {
-    let mut hist: HashMap<(i64, i64), Bin> = HashMap::new();
+    // One sign of each displacement puts its bin in rows 0 ..= r, columns −r ..= r.
+    let r = (reach.max(0.0) / BIN_PX).ceil() as i64 + 1;
+    let side = 2 * r + 1;
+    let mut counts = vec![0u32; (side * (r + 1)) as usize];
+    let mut sums = vec![[0.0f64; 2]; counts.len()];
+    // Lengths from 4 px to `reach`. The squares decide all but the pairs within a px of
+    // `reach`, whose length is taken (a square root is exact to the last bit, a squared
+    // `reach` is not). And √x < 4 exactly when x < 16.
+    let (near, far) = ((reach - 1.0).max(0.0).powi(2), (reach + 1.0) * (reach + 1.0));
     for (i, p) in points.iter().enumerate() {
         for q in &points[i + 1..] {
             let d = [q[0] - p[0], q[1] - p[1]];
-            let len = (d[0] * d[0] + d[1] * d[1]).sqrt();
-            if len < 4.0 || len > reach {
+            let len2 = d[0] * d[0] + d[1] * d[1];
+            if len2 < 16.0 || len2 > far || (len2 > near && len2.sqrt() > reach) {
                 continue;
             }
             let d = one_sign(d);
-            let bin = hist.entry(((d[0] / BIN_PX).round() as i64, (d[1] / BIN_PX).round() as i64)).or_default();
-            bin.0 += 1;
-            bin.1 = [bin.1[0] + d[0], bin.1[1] + d[1]];
+            let bin = (round_i64(d[1] / BIN_PX) * side + round_i64(d[0] / BIN_PX) + r) as usize;
+            counts[bin] += 1;
+            sums[bin] = [sums[bin][0] + d[0], sums[bin][1] + d[1]];
         }
     }
-    let mut top: Vec<((i64, i64), Bin)> = hist.into_iter().filter(|(_, (c, _))| *c >= floor).collect();
-    top.sort_by(|a, b| b.1 .0.cmp(&a.1 .0).then(a.0.cmp(&b.0)));
-    top.into_iter().take(n).map(|(_, (c, sum))| [sum[0] / c as f64, sum[1] / c as f64]).collect()
+    // Ranked by count, then by the bin's (column, row).
+    let mut top: Vec<((i64, i64), usize)> = (0..counts.len())
+        .filter(|&k| counts[k] as usize >= floor.max(1))
+        .map(|k| ((k as i64 % side - r, k as i64 / side), k))
+        .collect();
+    top.sort_by(|a, b| counts[b.1].cmp(&counts[a.1]).then(a.0.cmp(&b.0)));
+    top.into_iter().take(n).map(|(_, k)| [sums[k][0] / counts[k] as f64, sums[k][1] / counts[k] as f64]).collect()
 }
 
-/// Bins of the displacement histogram and cells of [`PointGrid`], px.
+/// Bins of the displacement histograms, px; also the radius within which a recurring point is sought.
 const BIN_PX: f64 = 2.0;
 /// Displacement bins ranked before their recurrence is counted exactly.
 const RANKED_BINS: usize = 24;
@@ -121,12 +202,12 @@ pub(crate) fn recurring_shifts(
     let step = from.len().div_ceil(SAMPLE).max(1);
     let sample: Vec<[f64; 2]> = from.iter().step_by(step).copied().collect();
     for m in &sample {
-        for q in to.points() {
+        for q in to.columns(m[0] - reach, m[0] + reach) {
             let d = [q[0] - m[0], q[1] - m[1]];
             if d[0] * d[0] + d[1] * d[1] > reach * reach {
                 continue;
             }
-            let (i, j) = ((d[0] / BIN_PX).round() as i64 + half, (d[1] / BIN_PX).round() as i64 + half);
+            let (i, j) = (round_i64(d[0] / BIN_PX) + half, round_i64(d[1] / BIN_PX) + half);
             hist[j as usize * side + i as usize] += 1;
         }
     }
@@ -325,6 +406,58 @@ mod tests {
         assert!(r[..66].iter().filter(|&&r| r).count() <= 2, "{:?}", &r[..66]);
         assert_eq!(r[66..].iter().filter(|&&r| !r).count(), 2, "{:?}", &r[66..]);
         assert!(repeats(&[]).is_empty());
+    }
+
+    #[test]
+    fn round_i64_and_floor_i64_round_as_round_and_floor_do() {
+        let mut next = uniform(5);
+        // Quarters, halves and whole numbers, and the floats either side of each.
+        let steps = (-40..=40).flat_map(|k| {
+            let q = k as f64 * 0.25;
+            [q.next_down(), q, q.next_up()]
+        });
+        let wide = (0..2000).map(|_| 600.0 * (next() - 0.5));
+        let edges = [0.0, -0.0, 0.49999999999999994, -0.49999999999999994, 4503599627370497.0, 1e300, -1e300, f64::NAN];
+        for x in steps.chain(wide).chain(edges) {
+            assert_eq!(round_i64(x), x.round() as i64, "{x}");
+            assert_eq!(floor_i64(x), x.floor() as i64, "{x}");
+        }
+    }
+
+    #[test]
+    fn the_grid_finds_what_a_search_of_every_point_finds() {
+        let mut next = uniform(3);
+        // Scattered points, some clustered within a px, some at negative coordinates.
+        let mut pts: Vec<[f64; 2]> = (0..300).map(|_| [300.0 * next() - 40.0, 200.0 * next() - 20.0]).collect();
+        pts.extend((0..40).map(|_| [100.0 + next(), 50.0 + next()]));
+        let grid = PointGrid::new(pts.clone());
+        for _ in 0..5000 {
+            let q = [340.0 * next() - 60.0, 240.0 * next() - 40.0];
+            for radius in [REPEAT_PX, BIN_PX, 0.3] {
+                let d2 = |p: &[f64; 2]| (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2);
+                let truth = pts.iter().filter(|p| d2(p) <= radius * radius).min_by(|a, b| d2(a).total_cmp(&d2(b)));
+                assert_eq!(grid.nearest_within(q, radius), truth.copied(), "{q:?} within {radius}");
+            }
+        }
+        assert_eq!(PointGrid::new(Vec::new()).nearest_within([0.0, 0.0], 2.0), None);
+    }
+
+    #[test]
+    fn a_lattices_most_frequent_displacements_are_its_pitches() {
+        // An 8 × 6 lattice of pitch (14.5, 0) × (0, 20), each point moved by up to ±0.2 px along
+        // its row (a displacement across a row, up or down, would fall in either sign's bin).
+        let mut next = uniform(9);
+        let pts: Vec<[f64; 2]> = (0..6)
+            .flat_map(|j| (0..8).map(move |i| [i as f64 * 14.5, j as f64 * 20.0]))
+            .map(|p| [p[0] + 0.4 * next() - 0.2, p[1]])
+            .collect();
+        let top = frequent_displacements(&pts, 100.0, 10, 2);
+        // One sign of each: 7 · 6 pairs along x, 8 · 5 along y.
+        assert_eq!(top.len(), 2, "{top:?}");
+        assert!((top[0][0] - 14.5).abs() < 0.1 && top[0][1].abs() < 0.1, "{top:?}");
+        assert!(top[1][0].abs() < 0.1 && (top[1][1] - 20.0).abs() < 0.1, "{top:?}");
+        // Nothing recurs as often as `floor` asks.
+        assert!(frequent_displacements(&pts, 100.0, 43, 2).is_empty());
     }
 
     #[test]
