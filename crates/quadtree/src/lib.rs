@@ -248,10 +248,16 @@ impl<T> LinearQuadtree<T> {
 
     /// Every item whose position lies in `region` (exactly: cells are visited, positions filtered).
     pub fn query<'a>(&'a self, region: &Region) -> impl Iterator<Item = &'a ([f64; 2], T)> + 'a {
+        self.query_ranked(region).map(|(_, item)| item)
+    }
+
+    /// [`LinearQuadtree::query`] with each item's rank in key order, for data kept beside the
+    /// tree in that order (see [`LinearQuadtree::payloads`]).
+    pub fn query_ranked<'a>(&'a self, region: &Region) -> impl Iterator<Item = (usize, &'a ([f64; 2], T))> + 'a {
         let r = *region;
         let ranges = self.grid.ranges(&r);
         let spans: Vec<std::ops::Range<usize>> = ranges.index_ranges(&self.keys).collect();
-        spans.into_iter().flat_map(move |s| self.items[s].iter()).filter(move |(p, _)| r.contains(*p))
+        spans.into_iter().flat_map(move |s| s.clone().zip(&self.items[s])).filter(move |(_, (p, _))| r.contains(*p))
     }
 }
 
@@ -291,6 +297,9 @@ mod tests {
             got.sort_unstable();
             let want: Vec<usize> = pts.iter().enumerate().filter(|(_, &(x, y))| region.contains([x, y])).map(|(i, _)| i).collect();
             prop_assert_eq!(got, want);
+            // Ranks name the items in key order.
+            let payloads: Vec<usize> = tree.payloads().copied().collect();
+            prop_assert!(tree.query_ranked(&region).all(|(rank, (_, i))| payloads[rank] == *i));
         }
     }
 }

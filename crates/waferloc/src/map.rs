@@ -2,6 +2,7 @@
 //! when built from pixels, its edge-orientation raster.
 
 use serde::{Deserialize, Serialize};
+use std::sync::OnceLock;
 use waferloc_features::{
     detect_corners_tiled, Corner, DetectorConfig, EdgeConfig, EdgeRaster, FeatureError, GrayImage,
 };
@@ -61,6 +62,10 @@ pub struct WaferMap {
     features: Vec<Corner>,
     index: HashIndex,
     tree: LinearQuadtree<u32>,
+    /// The features' bisectors in the quadtree's order, made on first use: a query reads them
+    /// where it reads the positions, not one feature at a time from all over `features`.
+    #[serde(skip)]
+    tree_bisectors: OnceLock<Vec<f32>>,
     /// Which edge directions lie where (maps built from pixels; `None` from corners alone, whose
     /// localization rests on corners only).
     edges: Option<EdgeRaster>,
@@ -157,6 +162,7 @@ impl WaferMap {
             features,
             index,
             tree,
+            tree_bisectors: OnceLock::new(),
             edges: None,
             source: None,
         })
@@ -237,10 +243,10 @@ impl WaferMap {
     /// Map feature positions and bisectors under the footprint of a `field` placed by `eye_to_map`, with a
     /// small margin.
     pub fn points_near(&self, eye_to_map: &Similarity, field: (u32, u32)) -> (Vec<[f64; 2]>, Vec<f64>) {
-        self.tree
-            .query(&footprint(eye_to_map, field))
-            .map(|(p, i)| (*p, self.features[*i as usize].bisector as f64))
-            .unzip()
+        let bisectors = self
+            .tree_bisectors
+            .get_or_init(|| self.tree.payloads().map(|&i| self.features[i as usize].bisector).collect());
+        self.tree.query_ranked(&footprint(eye_to_map, field)).map(|(rank, (p, _))| (*p, bisectors[rank] as f64)).unzip()
     }
 
     /// Map feature positions under the footprint of a `field` placed by `eye_to_map`, grown by
