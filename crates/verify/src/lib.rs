@@ -355,7 +355,8 @@ fn correspond(
     // knows every candidate (the same nearest feature as the triangulation's, when it can match).
     let gated = tol + shift.abs() <= NEAR_PX;
     for &(mi, q) in projected {
-        let nearest = if gated { eye.nearest_within_reach(q) } else { eye.nearest(q) };
+        // (Only the feature: its residual below is the distance that counts.)
+        let nearest = if gated { eye.reach.nearest_squared(&eye.points, q) } else { eye.nearest(q) };
         if let Some((ei, _)) = nearest {
             let d = eye.residual(ei, q, shift);
             if d <= tol && best[ei].is_none_or(|(_, bd)| d < bd) && gate.agrees(eye, ei, mi) {

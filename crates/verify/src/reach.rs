@@ -60,6 +60,12 @@ impl ReachGrid {
     /// The nearest of `points` (those the grid was built from) to `q` and its distance, when it
     /// lies within the grid's reach and `q` inside the field; `None` otherwise.
     pub(crate) fn nearest(&self, points: &[[f64; 2]], q: [f64; 2]) -> Option<(usize, f64)> {
+        self.nearest_squared(points, q).map(|(i, d2)| (i, d2.sqrt()))
+    }
+
+    /// [`ReachGrid::nearest`] with the squared distance: for callers that want only the feature,
+    /// no square root.
+    pub(crate) fn nearest_squared(&self, points: &[[f64; 2]], q: [f64; 2]) -> Option<(usize, f64)> {
         if !(q[0] >= 0.0 && q[1] >= 0.0 && q[0] < self.field.0 && q[1] < self.field.1) {
             return None;
         }
@@ -73,7 +79,20 @@ impl ReachGrid {
                 best = Some((i as usize, d2));
             }
         }
-        best.map(|(i, d2)| (i, d2.sqrt())).filter(|&(_, d)| d <= self.reach)
+        best.filter(|&(_, d2)| within(d2, self.reach))
+    }
+}
+
+/// Whether `d2.sqrt() <= r`, exactly, for a squared distance `d2` (≥ 0 or NaN), taking the root
+/// only where `d2` is within a billionth of `r²` (where the rounding of `r²` could decide it).
+fn within(d2: f64, r: f64) -> bool {
+    let r2 = r * r;
+    if d2 < r2 * (1.0 - 1e-9) {
+        true
+    } else if d2 > r2 * (1.0 + 1e-9) {
+        false
+    } else {
+        d2.sqrt() <= r
     }
 }
 
@@ -111,6 +130,21 @@ mod tests {
                         _ => panic!("n={n} reach={reach} q={q:?}: truth {truth:?}, grid {got:?}"),
                     }
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn within_says_what_the_square_root_says() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for r in [0.0f64, 1.0, 3.0, 5.0, 9.5, 0.1] {
+            let r2 = r * r;
+            // The squares about r², the floats either side of it, and NaN.
+            let mut tries = vec![r2, r2.next_up(), r2.next_down(), f64::NAN, f64::INFINITY];
+            tries.extend((0..2000).map(|_| r2 * rng.random_range(0.999_999_998..1.000_000_002)));
+            tries.extend((0..2000).map(|_| rng.random_range(0.0..(2.0 * r2).max(1.0))));
+            for d2 in tries.into_iter().filter(|d2| d2.is_nan() || *d2 >= 0.0) {
+                assert_eq!(within(d2, r), d2.sqrt() <= r, "d² = {d2}, r = {r}");
             }
         }
     }
