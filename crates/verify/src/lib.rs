@@ -302,13 +302,17 @@ fn ln_gamma(x: f64) -> f64 {
 /// Map points (map px) projected into the eye frame by `to_eye`, kept when inside the field.
 fn project(map: &[[f64; 2]], to_eye: &Similarity, field: (u32, u32), border: f64) -> Vec<(u32, [f64; 2])> {
     let (w, h) = (field.0 as f64 - 1.0, field.1 as f64 - 1.0);
-    map.iter()
-        .enumerate()
-        .filter_map(|(i, &p)| {
-            let q = to_eye.apply(p);
-            (q[0] >= border && q[1] >= border && q[0] <= w - border && q[1] <= h - border).then_some((i as u32, q))
-        })
-        .collect()
+    // Without a branch per point: a rotated field's box, which the map points fill, is up to
+    // half outside the field, and which points are is a coin toss.
+    let mut out = vec![(0u32, [0.0; 2]); map.len()];
+    let mut n = 0;
+    for (i, &p) in map.iter().enumerate() {
+        let q = to_eye.apply(p);
+        out[n] = (i as u32, q);
+        n += usize::from((q[0] >= border) & (q[1] >= border) & (q[0] <= w - border) & (q[1] <= h - border));
+    }
+    out.truncate(n);
+    out
 }
 
 /// The map side of a verification: points (map px) with optional directions (radians, NaN
