@@ -55,7 +55,8 @@ impl Region {
 
     /// True when `p` lies in the box.
     pub fn contains(&self, p: [f64; 2]) -> bool {
-        p[0] >= self.x0 && p[0] <= self.x1 && p[1] >= self.y0 && p[1] <= self.y1
+        // `&`, not `&&`: no branch for a filter to mispredict.
+        (p[0] >= self.x0) & (p[0] <= self.x1) & (p[1] >= self.y0) & (p[1] <= self.y1)
     }
 
     /// Area in px².
@@ -255,9 +256,21 @@ impl<T> LinearQuadtree<T> {
     /// tree in that order (see [`LinearQuadtree::payloads`]).
     pub fn query_ranked<'a>(&'a self, region: &Region) -> impl Iterator<Item = (usize, &'a ([f64; 2], T))> + 'a {
         let r = *region;
-        let ranges = self.grid.ranges(&r);
-        let spans: Vec<std::ops::Range<usize>> = ranges.index_ranges(&self.keys).collect();
-        spans.into_iter().flat_map(move |s| s.clone().zip(&self.items[s])).filter(move |(_, (p, _))| r.contains(*p))
+        self.spans(region)
+            .into_iter()
+            .flat_map(move |s| s.clone().zip(&self.items[s]))
+            .filter(move |(_, (p, _))| r.contains(*p))
+    }
+
+    /// The runs of ranks (in key order) of the cells that meet `region`: a superset of what
+    /// [`LinearQuadtree::query`] gives, for callers that filter the positions themselves.
+    pub fn spans(&self, region: &Region) -> Vec<std::ops::Range<usize>> {
+        self.grid.ranges(region).index_ranges(&self.keys).collect()
+    }
+
+    /// The items, in key order: rank `i` is `items()[i]`.
+    pub fn items(&self) -> &[([f64; 2], T)] {
+        &self.items
     }
 }
 

@@ -246,7 +246,21 @@ impl WaferMap {
         let bisectors = self
             .tree_bisectors
             .get_or_init(|| self.tree.payloads().map(|&i| self.features[i as usize].bisector).collect());
-        self.tree.query_ranked(&footprint(eye_to_map, field)).map(|(rank, (p, _))| (*p, bisectors[rank] as f64)).unzip()
+        let region = footprint(eye_to_map, field);
+        let spans = self.tree.spans(&region);
+        let most = spans.iter().map(|s| s.len()).sum();
+        let (mut points, mut dirs) = (vec![[0.0; 2]; most], vec![0.0; most]);
+        // Without a branch per point: a turned field's box holds many points outside it.
+        let mut n = 0;
+        for s in spans {
+            for (&(p, _), &b) in self.tree.items()[s.clone()].iter().zip(&bisectors[s]) {
+                (points[n], dirs[n]) = (p, b as f64);
+                n += usize::from(region.contains(p));
+            }
+        }
+        points.truncate(n);
+        dirs.truncate(n);
+        (points, dirs)
     }
 
     /// Map feature positions under the footprint of a `field` placed by `eye_to_map`, grown by
