@@ -168,7 +168,14 @@ impl Ridges {
     /// The squared magnitude an edge must reach: `relative_threshold`² of the 98th percentile
     /// of the ridges' squared magnitudes (read on every third pixel); infinite without ridges.
     fn threshold2(&self, cfg: &EdgeConfig) -> f32 {
-        let mut sample: Vec<f32> = self.ridge2.iter().step_by(3).copied().filter(|&m| m > 0.0).collect();
+        // Without a branch per pixel: over noise, a pixel is a ridge at random.
+        let mut sample = vec![0f32; self.ridge2.len().div_ceil(3)];
+        let mut n = 0;
+        for &m in self.ridge2.iter().step_by(3) {
+            sample[n] = m;
+            n += usize::from(m > 0.0);
+        }
+        sample.truncate(n);
         if sample.is_empty() {
             return f32::INFINITY;
         }
