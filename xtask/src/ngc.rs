@@ -285,9 +285,10 @@ pub fn run(root: &Path, seed: u64, map_size: (u32, u32), eyes: u64, timing_eyes:
             let hits = count(&|p| p.truth.locatable() && outcome(p) == Outcome::Hit);
             let misses = count(&|p| p.truth.locatable() && outcome(p) == Outcome::Miss);
             let fas = count(&|p| outcome(p) == Outcome::FalseAlarm);
-            let ratio = if method == "NGC" { format!("× {:.0}", med_n / med_w) } else { String::new() };
+            // One decimal: a ratio near the target of × 100 must not round onto it.
+            let ratio = if method == "NGC" { format!("× {:.1}", med_n / med_w) } else { String::new() };
             body.push_str(&format!(
-                "| {name} | {method} | {} | {fas} of {} | {} | {med:.1} | {ratio} |\n",
+                "| {name} | {method} | {} | {fas} of {} | {} | {med:.2} | {ratio} |\n",
                 rate(hits, locatable),
                 pairs.len(),
                 rate(misses, locatable)
