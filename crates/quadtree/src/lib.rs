@@ -249,17 +249,8 @@ impl<T> LinearQuadtree<T> {
 
     /// Every item whose position lies in `region` (exactly: cells are visited, positions filtered).
     pub fn query<'a>(&'a self, region: &Region) -> impl Iterator<Item = &'a ([f64; 2], T)> + 'a {
-        self.query_ranked(region).map(|(_, item)| item)
-    }
-
-    /// [`LinearQuadtree::query`] with each item's rank in key order, for data kept beside the
-    /// tree in that order (see [`LinearQuadtree::payloads`]).
-    pub fn query_ranked<'a>(&'a self, region: &Region) -> impl Iterator<Item = (usize, &'a ([f64; 2], T))> + 'a {
         let r = *region;
-        self.spans(region)
-            .into_iter()
-            .flat_map(move |s| s.clone().zip(&self.items[s]))
-            .filter(move |(_, (p, _))| r.contains(*p))
+        self.spans(region).into_iter().flat_map(move |s| self.items[s].iter()).filter(move |(p, _)| r.contains(*p))
     }
 
     /// The runs of ranks (in key order) of the cells that meet `region`: a superset of what
@@ -310,9 +301,6 @@ mod tests {
             got.sort_unstable();
             let want: Vec<usize> = pts.iter().enumerate().filter(|(_, &(x, y))| region.contains([x, y])).map(|(i, _)| i).collect();
             prop_assert_eq!(got, want);
-            // Ranks name the items in key order.
-            let payloads: Vec<usize> = tree.payloads().copied().collect();
-            prop_assert!(tree.query_ranked(&region).all(|(rank, (_, i))| payloads[rank] == *i));
         }
     }
 }

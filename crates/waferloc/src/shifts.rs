@@ -65,7 +65,7 @@ impl PointGrid {
 
     /// The column (of `x`) or row (of `y`) of the cell that holds a coordinate.
     fn cell_of(c: f64) -> i64 {
-        floor_i64(c / CELL_PX)
+        (c / CELL_PX).floor() as i64
     }
 
     /// The points whose x lies within `x0 ..= x1`, and some beside them: the columns of cells
@@ -101,31 +101,6 @@ impl PointGrid {
     }
 }
 
-/// Floats this large are whole numbers (2⁵²).
-const WHOLE: f64 = 4503599627370496.0;
-
-/// `x.floor() as i64` without a call into libm, which `floor` is on x86-64 without SSE4.1.
-fn floor_i64(x: f64) -> i64 {
-    // (`as` makes NaN 0, as it makes `NaN.floor()`.)
-    if x.is_nan() || x.abs() >= WHOLE {
-        return x as i64;
-    }
-    let i = x as i64;
-    i - i64::from(x < i as f64)
-}
-
-/// `x.round() as i64` (halves away from zero) without a call into libm, which `round` is on
-/// x86-64 without SSE4.1: `x − trunc(x)` is exact for |x| < 2⁵².
-fn round_i64(x: f64) -> i64 {
-    if x.is_nan() || x.abs() >= WHOLE {
-        return x as i64;
-    }
-    let i = x as i64;
-    let f = x - i as f64;
-    // Without branches: which way a displacement rounds is a coin toss.
-    i + i64::from(f >= 0.5) - i64::from(f <= -0.5)
-}
-
 /// `d` or `−d`, whichever has y > 0 (or y = 0 and x > 0): one sign
 /// for a displacement and its reverse.
 fn one_sign(d: [f64; 2]) -> [f64; 2] {
@@ -157,7 +132,7 @@ pub(crate) fn frequent_displacements(points: &[[f64; 2]], reach: f64, floor: usi
                 continue;
             }
             let d = one_sign(d);
-            let bin = (round_i64(d[1] / BIN_PX) * side + round_i64(d[0] / BIN_PX) + r) as usize;
+            let bin = ((d[1] / BIN_PX).round() as i64 * side + (d[0] / BIN_PX).round() as i64 + r) as usize;
             counts[bin] += 1;
             sums[bin] = [sums[bin][0] + d[0], sums[bin][1] + d[1]];
         }
@@ -207,7 +182,7 @@ pub(crate) fn recurring_shifts(
             if d[0] * d[0] + d[1] * d[1] > reach * reach {
                 continue;
             }
-            let (i, j) = (round_i64(d[0] / BIN_PX) + half, round_i64(d[1] / BIN_PX) + half);
+            let (i, j) = ((d[0] / BIN_PX).round() as i64 + half, (d[1] / BIN_PX).round() as i64 + half);
             hist[j as usize * side + i as usize] += 1;
         }
     }
@@ -406,22 +381,6 @@ mod tests {
         assert!(r[..66].iter().filter(|&&r| r).count() <= 2, "{:?}", &r[..66]);
         assert_eq!(r[66..].iter().filter(|&&r| !r).count(), 2, "{:?}", &r[66..]);
         assert!(repeats(&[]).is_empty());
-    }
-
-    #[test]
-    fn round_i64_and_floor_i64_round_as_round_and_floor_do() {
-        let mut next = uniform(5);
-        // Quarters, halves and whole numbers, and the floats either side of each.
-        let steps = (-40..=40).flat_map(|k| {
-            let q = k as f64 * 0.25;
-            [q.next_down(), q, q.next_up()]
-        });
-        let wide = (0..2000).map(|_| 600.0 * (next() - 0.5));
-        let edges = [0.0, -0.0, 0.49999999999999994, -0.49999999999999994, 4503599627370497.0, 1e300, -1e300, f64::NAN];
-        for x in steps.chain(wide).chain(edges) {
-            assert_eq!(round_i64(x), x.round() as i64, "{x}");
-            assert_eq!(floor_i64(x), x.floor() as i64, "{x}");
-        }
     }
 
     #[test]
