@@ -1,5 +1,6 @@
 //! How blurred an image is, and undoing part of it: an eye-point out of focus loses the corners of
-//! thin lines and narrow gaps, and an unsharp mask by its own blur gives some of them back.
+//! thin lines and narrow gaps, and a Richardson–Lucy deconvolution by its own blur gives some of
+//! them back.
 
 use crate::image::{gaussian_kernel, separable_blur, GrayImage};
 use crate::plane::Plane;
@@ -21,11 +22,11 @@ const MIN_RIDGES: usize = 50;
 /// (thin lines, narrow gaps), whose gradients cancel under the wider smoothing.
 ///
 /// ```
-/// use waferloc_features::{blur_sigma_px, unsharp_mask, GrayImage};
+/// use waferloc_features::{blur_sigma_px, gaussian_blur, GrayImage};
 /// // Squares of 16 px on a 128² field: sharp edges, then the same blurred by σ = 1.5 px.
 /// let px: Vec<f32> = (0..128 * 128).map(|i| if (i % 128 / 16 + i / 128 / 16) % 2 == 0 { 40.0 } else { 200.0 }).collect();
 /// let sharp = GrayImage::new(128, 128, px).unwrap();
-/// let blurred = unsharp_mask(&sharp, 1.5, -1.0); // an amount of −1 is the blur itself
+/// let blurred = gaussian_blur(&sharp, 1.5);
 /// assert!(blur_sigma_px(&sharp).unwrap() < 0.7);
 /// assert!((blur_sigma_px(&blurred).unwrap() - 1.5).abs() < 0.3);
 /// ```
@@ -89,18 +90,63 @@ fn gradient2(smooth: &[f32], w: usize, h: usize) -> Plane {
     m2
 }
 
-/// The image sharpened by an unsharp mask: `v + amount · (v − G_σ * v)`, clipped to the grey
-/// range of `img`.
-pub fn unsharp_mask(img: &GrayImage, sigma_px: f32, amount: f32) -> GrayImage {
+/// The image blurred by a Gaussian of σ `sigma_px`, clamped at the borders (the image itself for
+/// σ ≤ 0 or NaN).
+pub fn gaussian_blur(img: &GrayImage, sigma_px: f32) -> GrayImage {
     let (w, h) = (img.width() as usize, img.height() as usize);
-    if w == 0 || h == 0 || sigma_px.is_nan() || sigma_px <= 0.0 {
+    if w == 0 || h == 0 || !(sigma_px.is_finite() && sigma_px > 0.0) {
         return img.clone();
     }
-    let smooth = separable_blur(img.pixels(), w, h, &gaussian_kernel(sigma_px));
-    // Overshoot is clipped to the image's own grey range: rings beside strong edges would
-    // otherwise make corners of their own.
+    let px = separable_blur(img.pixels(), w, h, &gaussian_kernel(sigma_px)).to_vec();
+    GrayImage::new(img.width(), img.height(), px).unwrap_or_else(|_| img.clone())
+}
+
+/// How far the grey levels are lifted above the image's darkest before deconvolving, as a
+/// fraction of its grey range: Richardson–Lucy needs positive values, and a lift this small
+/// keeps its updates multiplicative (a large lift makes it a linear inverse filter, which
+/// amplifies noise: `docs/BENCHMARKS.md`, "Blurred eye-points deconvolved").
+const DECONVOLUTION_LIFT: f32 = 0.05;
+
+/// The image deconvolved by a Gaussian point-spread function of σ `sigma_px`: `iterations` rounds
+/// of Richardson–Lucy over-relaxed, `u ← u · c²` with `c = G_σ * (d / (G_σ * u))`, from `u = d`,
+/// on the grey levels lifted to be positive, then clipped to the grey range of `img` (rings
+/// beside strong edges would otherwise make corners of their own).
+///
+/// The plain update is `u ← u · c`; squaring the correction takes about two plain rounds in one
+/// (on the eval's quick gate, 3 such rounds found what 5 plain ones did). The multiplicative
+/// update keeps values positive and sharpens edges with less noise than a linear inverse filter
+/// or an unsharp mask of the same σ. Its result is not exactly the same under `v → c − v`: the
+/// lift is taken from the darkest grey level.
+///
+/// ```
+/// use waferloc_features::{blur_sigma_px, deconvolve, gaussian_blur, GrayImage};
+/// let px: Vec<f32> = (0..128 * 128).map(|i| if (i % 128 / 16 + i / 128 / 16) % 2 == 0 { 40.0 } else { 200.0 }).collect();
+/// let blurred = gaussian_blur(&GrayImage::new(128, 128, px).unwrap(), 1.5);
+/// let sharper = deconvolve(&blurred, 1.5, 3);
+/// assert!(blur_sigma_px(&sharper).unwrap() < blur_sigma_px(&blurred).unwrap() - 0.3);
+/// ```
+///
+/// # Runtime
+/// O(iterations · w · h · σ): two separable blurs a round.
+pub fn deconvolve(img: &GrayImage, sigma_px: f32, iterations: usize) -> GrayImage {
+    let (w, h) = (img.width() as usize, img.height() as usize);
     let (lo, hi) = img.pixels().iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
-    let px = img.pixels().iter().zip(&smooth).map(|(&v, &s)| (v + amount * (v - s)).clamp(lo, hi)).collect();
+    if w == 0 || h == 0 || iterations == 0 || !(sigma_px.is_finite() && sigma_px > 0.0) || hi <= lo {
+        return img.clone();
+    }
+    let kernel = gaussian_kernel(sigma_px);
+    let lift = DECONVOLUTION_LIFT * (hi - lo);
+    let observed: Plane = img.pixels().iter().map(|&v| v - lo + lift).collect();
+    let mut estimate: Plane = observed.iter().copied().collect();
+    for _ in 0..iterations {
+        let predicted = separable_blur(&estimate, w, h, &kernel);
+        let ratio: Plane = observed.iter().zip(predicted.iter()).map(|(&d, &p)| d / p.max(f32::MIN_POSITIVE)).collect();
+        let correction = separable_blur(&ratio, w, h, &kernel);
+        for (u, &c) in estimate.iter_mut().zip(correction.iter()) {
+            *u *= c * c;
+        }
+    }
+    let px = estimate.iter().map(|&u| (u + lo - lift).clamp(lo, hi)).collect();
     GrayImage::new(img.width(), img.height(), px).unwrap_or_else(|_| img.clone())
 }
 
@@ -154,15 +200,42 @@ mod tests {
     }
 
     #[test]
-    fn sharpening_steepens_edges_within_the_grey_range() {
+    fn deconvolution_steepens_edges_within_the_grey_range() {
+        for seed in [7, 8] {
+            let img = layout(1.5, seed);
+            let sharp = deconvolve(&img, 1.5, 3);
+            let (lo, hi) = img.pixels().iter().fold((f32::MAX, f32::MIN), |(l, h), &v| (l.min(v), h.max(v)));
+            assert!(sharp.pixels().iter().all(|v| (lo..=hi).contains(v)));
+            let (before, after) = (blur_sigma_px(&img).unwrap(), blur_sigma_px(&sharp).unwrap());
+            assert!(after < before - 0.4, "seed {seed}: blur {before} -> {after}");
+            // More rounds undo more of the blur; the sharp layout is nearer the result than the blurred.
+            assert!(blur_sigma_px(&deconvolve(&img, 1.5, 6)).unwrap() < after);
+            let truth = layout(0.0, seed);
+            let err = |a: &GrayImage| a.pixels().iter().zip(truth.pixels()).map(|(x, y)| (x - y).abs()).sum::<f32>();
+            assert!(err(&sharp) < 0.8 * err(&img), "seed {seed}: {} against {}", err(&sharp), err(&img));
+        }
+    }
+
+    #[test]
+    fn deconvolution_leaves_what_it_cannot_sharpen() {
         let img = layout(1.5, 7);
-        let sharp = unsharp_mask(&img, 1.5, 2.5);
-        let (lo, hi) = img.pixels().iter().fold((f32::MAX, f32::MIN), |(l, h), &v| (l.min(v), h.max(v)));
-        assert!(sharp.pixels().iter().all(|v| (lo..=hi).contains(v)));
-        assert!(blur_sigma_px(&sharp).unwrap() < blur_sigma_px(&img).unwrap() - 0.3);
-        // Amount 0 changes nothing; a flat image stays flat.
-        assert_eq!(unsharp_mask(&img, 1.5, 0.0).pixels(), img.pixels());
+        // No rounds, no blur, or a flat image: the image itself.
+        assert_eq!(deconvolve(&img, 1.5, 0).pixels(), img.pixels());
+        assert_eq!(deconvolve(&img, 0.0, 5).pixels(), img.pixels());
+        assert_eq!(deconvolve(&img, f32::NAN, 5).pixels(), img.pixels());
         let flat = GrayImage::new(9, 9, vec![3.0; 81]).unwrap();
-        assert!(unsharp_mask(&flat, 1.0, 2.0).pixels().iter().all(|&v| (v - 3.0).abs() < 1e-5));
+        assert_eq!(deconvolve(&flat, 1.0, 5).pixels(), flat.pixels());
+        let empty = GrayImage::new(0, 0, Vec::new()).unwrap();
+        assert_eq!(deconvolve(&empty, 1.0, 5).pixels().len(), 0);
+    }
+
+    #[test]
+    fn a_gaussian_blur_keeps_the_mean_and_blurs() {
+        let img = layout(0.0, 3);
+        let blurred = gaussian_blur(&img, 1.5);
+        let mean = |a: &GrayImage| a.pixels().iter().sum::<f32>() / a.pixels().len() as f32;
+        assert!((mean(&blurred) - mean(&img)).abs() < 0.5);
+        assert!((blur_sigma_px(&blurred).unwrap() - 1.5).abs() < 0.35);
+        assert_eq!(gaussian_blur(&img, 0.0).pixels(), img.pixels());
     }
 }

@@ -100,10 +100,18 @@ pub(crate) fn gaussian_kernel(sigma: f32) -> Vec<f32> {
     k
 }
 
+/// Pixels summed side by side in the blur's inner loop: four AVX vectors, so that each tap's
+/// multiply-adds run while the previous tap's are still in flight.
+const BLUR_LANES: usize = 32;
+
 /// Convolves a `w × h` plane with `kernel` along x then y, clamping at the borders.
 ///
+/// Each pixel sums its taps in kernel order from 0 (so the result is the same, bit for bit, however
+/// the loops are laid out); the sums of [`BLUR_LANES`] neighbouring pixels are kept in registers
+/// and advanced tap by tap, so that the loops vectorise along x.
+///
 /// # Runtime
-/// O(w·h·|kernel|); both passes run along rows, tap by tap, so that they vectorise.
+/// O(w·h·|kernel|).
 pub(crate) fn separable_blur(src: &[f32], w: usize, h: usize, kernel: &[f32]) -> Plane {
     let r = kernel.len() / 2;
     let mut tmp = Plane::zeroed(w * h);
@@ -115,27 +123,46 @@ pub(crate) fn separable_blur(src: &[f32], w: usize, h: usize, kernel: &[f32]) ->
             padded[i] = row[0];
             padded[r + w + i] = row[w - 1];
         }
-        // Tap by tap over the whole row, so that the loop runs along x (and vectorizes); each
-        // pixel still sums its taps in kernel order.
-        let out = &mut tmp[y * w..(y + 1) * w];
-        for (k, &kv) in kernel.iter().enumerate() {
-            for (o, &v) in out.iter_mut().zip(&padded[k..k + w]) {
-                *o += kv * v;
-            }
-        }
+        // Tap k of output pixel x is padded[x + k].
+        let taps: Vec<&[f32]> = (0..kernel.len()).map(|k| &padded[k..k + w]).collect();
+        convolve_lanes(&mut tmp[y * w..(y + 1) * w], kernel, &taps);
     }
     let mut dst = Plane::zeroed(w * h);
+    let mut taps: Vec<&[f32]> = Vec::with_capacity(kernel.len());
     for y in 0..h {
-        let out = &mut dst[y * w..(y + 1) * w];
-        for (k, &kv) in kernel.iter().enumerate() {
+        taps.clear();
+        taps.extend((0..kernel.len()).map(|k| {
             let sy = (y as isize + k as isize - r as isize).clamp(0, h as isize - 1) as usize;
-            let row = &tmp[sy * w..(sy + 1) * w];
-            for (o, &v) in out.iter_mut().zip(row) {
-                *o += kv * v;
-            }
-        }
+            &tmp[sy * w..(sy + 1) * w]
+        }));
+        convolve_lanes(&mut dst[y * w..(y + 1) * w], kernel, &taps);
     }
     dst
+}
+
+/// `out[x] = Σ_k kernel[k] · taps[k][x]`, summed in k order from 0, [`BLUR_LANES`] pixels at a
+/// time (each `taps[k]` as long as `out`).
+fn convolve_lanes(out: &mut [f32], kernel: &[f32], taps: &[&[f32]]) {
+    let n = out.len();
+    let mut x0 = 0;
+    while x0 + BLUR_LANES <= n {
+        let mut acc = [0f32; BLUR_LANES];
+        for (&kv, tap) in kernel.iter().zip(taps) {
+            let lane: &[f32; BLUR_LANES] = tap[x0..x0 + BLUR_LANES].try_into().expect("a whole chunk");
+            for (a, &v) in acc.iter_mut().zip(lane) {
+                *a += kv * v;
+            }
+        }
+        out[x0..x0 + BLUR_LANES].copy_from_slice(&acc);
+        x0 += BLUR_LANES;
+    }
+    for x in x0..n {
+        let mut acc = 0f32;
+        for (&kv, tap) in kernel.iter().zip(taps) {
+            acc += kv * tap[x];
+        }
+        out[x] = acc;
+    }
 }
 
 /// What flat areas show of `values` (a gradient energy or magnitude per pixel): its 20th

@@ -27,7 +27,7 @@ mod image;
 mod plane;
 mod tiled;
 
-pub use blur::{blur_sigma_px, unsharp_mask};
+pub use blur::{blur_sigma_px, deconvolve, gaussian_blur};
 pub use detect::{detect_corners, wrap_quarter, Corner, DetectorConfig};
 pub use edges::{
     accepted_bins, accepted_bins_at, bin_position, edge_samples, EdgeConfig, EdgeLine, EdgeRaster, EdgeSample,

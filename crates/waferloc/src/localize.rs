@@ -2,8 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 use waferloc_features::{
-    blur_sigma_px, detect_corners, edge_samples, unsharp_mask, Corner, DetectorConfig, EdgeConfig, EdgeRaster,
-    GrayImage,
+    blur_sigma_px, deconvolve, detect_corners, edge_samples, Corner, DetectorConfig, EdgeConfig, EdgeRaster, GrayImage,
 };
 use waferloc_hash::{select_bases, Vote, VoteConfig, VoteStats};
 use waferloc_quadtree::Region;
@@ -109,9 +108,11 @@ pub struct LocalizerConfig {
     pub shared_error: SharedError,
     /// An eye-point out of focus is sharpened before its corners and edges are read (never the
     /// map): when its edges' blur ([`waferloc_features::blur_sigma_px`]) is at least
-    /// `min_blur_px`, by an unsharp mask of that σ. Out of focus, a view loses the corners of thin
-    /// lines and narrow gaps first; sharpening gives some of them back (`docs/BENCHMARKS.md`,
-    /// "Sharpening blurred eye-points"). Default: from 0.9 px, amount 2.5; `None`: off.
+    /// `min_blur_px`, it is deconvolved by a Gaussian of that σ times `psf_scale`
+    /// ([`waferloc_features::deconvolve`]). Out of focus, a view loses the corners of thin lines
+    /// and narrow gaps first; sharpening gives some of them back (`docs/BENCHMARKS.md`,
+    /// "Sharpening blurred eye-points", "Blurred eye-points deconvolved"). Default: from 0.7 px,
+    /// σ × 1.15, 3 rounds; `None`: off.
     #[serde(default = "default_eye_sharpening")]
     pub eye_sharpening: Option<Sharpening>,
     /// The pose found is refined last on the eye-point's edges, laid across the map's edges
@@ -154,18 +155,24 @@ fn default_edge_rescue_log10() -> Option<f64> {
 /// the name (noise, a blank area) may come out large.
 const MAX_SHARPENED_BLUR_PX: f32 = 3.0;
 
-/// See [`LocalizerConfig::eye_sharpening`]: `v + amount · (v − G_σ * v)`, σ the eye-point's own
-/// blur.
+/// The most rounds of deconvolution a config may ask for: each costs two blurs of the field.
+const MAX_SHARPENING_ITERATIONS: usize = 50;
+
+/// See [`LocalizerConfig::eye_sharpening`]: Richardson–Lucy deconvolution by a Gaussian of the
+/// eye-point's own blur.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Sharpening {
     /// Eye-points whose edges are blurred less than this are left as they are, eye px.
     pub min_blur_px: f64,
-    /// How much of the difference from the blurred image is added back.
-    pub amount: f64,
+    /// The point-spread function's σ, as a multiple of the measured blur: the estimate reads low
+    /// where thin lines and narrow gaps pull it down.
+    pub psf_scale: f64,
+    /// Rounds of (over-relaxed) Richardson–Lucy, 1–50.
+    pub iterations: usize,
 }
 
 fn default_eye_sharpening() -> Option<Sharpening> {
-    Some(Sharpening { min_blur_px: 0.9, amount: 2.5 })
+    Some(Sharpening { min_blur_px: 0.7, psf_scale: 1.15, iterations: 3 })
 }
 
 /// See [`LocalizerConfig::shared_error`].
@@ -284,8 +291,11 @@ impl LocalizerConfig {
             if !(s.min_blur_px.is_finite() && s.min_blur_px > 0.0) {
                 return bad("eye_sharpening.min_blur_px", s.min_blur_px);
             }
-            if !(s.amount.is_finite() && (0.0..=10.0).contains(&s.amount)) {
-                return bad("eye_sharpening.amount", s.amount);
+            if !(s.psf_scale.is_finite() && (0.25..=4.0).contains(&s.psf_scale)) {
+                return bad("eye_sharpening.psf_scale", s.psf_scale);
+            }
+            if !(1..=MAX_SHARPENING_ITERATIONS).contains(&s.iterations) {
+                return bad("eye_sharpening.iterations", s.iterations as f64);
             }
         }
         Ok(())
@@ -590,7 +600,7 @@ impl<'m> Localizer<'m> {
             .eye_sharpening
             .and_then(|s| Some((s, blur_sigma_px(eye)?)))
             .filter(|&(s, blur)| blur as f64 >= s.min_blur_px)
-            .map(|(s, blur)| unsharp_mask(eye, blur.min(MAX_SHARPENED_BLUR_PX), s.amount as f32));
+            .map(|(s, blur)| deconvolve(eye, blur.min(MAX_SHARPENED_BLUR_PX) * s.psf_scale as f32, s.iterations));
         let eye = sharpened.as_ref().unwrap_or(eye);
         let corners: Vec<Corner> = detect_corners(eye, &cfg.detector)?;
         let mut trace = Trace {

@@ -243,15 +243,32 @@ fn cases() -> Vec<Case> {
             Error("shared_error.center_px"),
         ),
         (
-            "sharpening by a negative amount",
+            "sharpening by a negative point-spread function",
             Box::new(move || {
                 localize_with(
                     constant(8, 8, 0.0),
-                    LocalizerConfig { eye_sharpening: Some(Sharpening { min_blur_px: 0.9, amount: -1.0 }), ..cfg() },
+                    LocalizerConfig {
+                        eye_sharpening: Some(Sharpening { min_blur_px: 0.9, psf_scale: -1.0, iterations: 5 }),
+                        ..cfg()
+                    },
                     Prior::default(),
                 )
             }),
-            Error("eye_sharpening.amount"),
+            Error("eye_sharpening.psf_scale"),
+        ),
+        (
+            "sharpening in no rounds",
+            Box::new(move || {
+                localize_with(
+                    constant(8, 8, 0.0),
+                    LocalizerConfig {
+                        eye_sharpening: Some(Sharpening { min_blur_px: 0.9, psf_scale: 1.0, iterations: 0 }),
+                        ..cfg()
+                    },
+                    Prior::default(),
+                )
+            }),
+            Error("eye_sharpening.iterations"),
         ),
         (
             "NaN false-alarm threshold",
