@@ -7,7 +7,9 @@ use criterion::{criterion_group, criterion_main, Criterion};
 
 mod features {
     use criterion::{black_box, BenchmarkId, Criterion};
-    use waferloc_features::{blur_sigma_px, detect_corners, edge_samples, DetectorConfig, EdgeConfig, GrayImage};
+    use waferloc_features::{
+        blur_sigma_px, deconvolve, detect_corners, edge_samples, gaussian_blur, DetectorConfig, EdgeConfig, GrayImage,
+    };
 
     pub fn bench(c: &mut Criterion) {
         let wafer = super::common::wafer((2048, 2048));
@@ -22,6 +24,12 @@ mod features {
             });
             group.bench_with_input(BenchmarkId::new("blur_sigma", side), &img, |b, img| {
                 b.iter(|| blur_sigma_px(black_box(img)))
+            });
+            // A blurred view's deconvolution at the localizer's default rounds (σ 1.3 px: a blur of
+            // about 1.1 px, measured, times the default 1.15).
+            let blurred = gaussian_blur(&img, 1.1);
+            group.bench_with_input(BenchmarkId::new("deconvolve", side), &blurred, |b, img| {
+                b.iter(|| deconvolve(black_box(img), 1.3, 3))
             });
         }
         group.finish();

@@ -116,6 +116,7 @@ pub(crate) fn separable_blur(src: &[f32], w: usize, h: usize, kernel: &[f32]) ->
     let r = kernel.len() / 2;
     let mut tmp = Plane::zeroed(w * h);
     let mut padded = vec![0f32; w + 2 * r];
+    let along_row: Vec<usize> = (0..kernel.len()).collect();
     for y in 0..h {
         let row = &src[y * w..(y + 1) * w];
         padded[r..r + w].copy_from_slice(row);
@@ -124,31 +125,29 @@ pub(crate) fn separable_blur(src: &[f32], w: usize, h: usize, kernel: &[f32]) ->
             padded[r + w + i] = row[w - 1];
         }
         // Tap k of output pixel x is padded[x + k].
-        let taps: Vec<&[f32]> = (0..kernel.len()).map(|k| &padded[k..k + w]).collect();
-        convolve_lanes(&mut tmp[y * w..(y + 1) * w], kernel, &taps);
+        convolve_lanes(&mut tmp[y * w..(y + 1) * w], kernel, &padded, &along_row);
     }
     let mut dst = Plane::zeroed(w * h);
-    let mut taps: Vec<&[f32]> = Vec::with_capacity(kernel.len());
+    let mut down_column = vec![0usize; kernel.len()];
     for y in 0..h {
-        taps.clear();
-        taps.extend((0..kernel.len()).map(|k| {
-            let sy = (y as isize + k as isize - r as isize).clamp(0, h as isize - 1) as usize;
-            &tmp[sy * w..(sy + 1) * w]
-        }));
-        convolve_lanes(&mut dst[y * w..(y + 1) * w], kernel, &taps);
+        // Tap k of output pixel x is row y + k − r of the first pass, clamped.
+        for (k, start) in down_column.iter_mut().enumerate() {
+            *start = (y as isize + k as isize - r as isize).clamp(0, h as isize - 1) as usize * w;
+        }
+        convolve_lanes(&mut dst[y * w..(y + 1) * w], kernel, &tmp, &down_column);
     }
     dst
 }
 
-/// `out[x] = Σ_k kernel[k] · taps[k][x]`, summed in k order from 0, [`BLUR_LANES`] pixels at a
-/// time (each `taps[k]` as long as `out`).
-fn convolve_lanes(out: &mut [f32], kernel: &[f32], taps: &[&[f32]]) {
+/// `out[x] = Σ_k kernel[k] · src[starts[k] + x]`, summed in k order from 0, [`BLUR_LANES`] pixels
+/// at a time.
+fn convolve_lanes(out: &mut [f32], kernel: &[f32], src: &[f32], starts: &[usize]) {
     let n = out.len();
     let mut x0 = 0;
     while x0 + BLUR_LANES <= n {
         let mut acc = [0f32; BLUR_LANES];
-        for (&kv, tap) in kernel.iter().zip(taps) {
-            let lane: &[f32; BLUR_LANES] = tap[x0..x0 + BLUR_LANES].try_into().expect("a whole chunk");
+        for (&kv, &start) in kernel.iter().zip(starts) {
+            let lane: &[f32; BLUR_LANES] = src[start + x0..start + x0 + BLUR_LANES].try_into().expect("a whole chunk");
             for (a, &v) in acc.iter_mut().zip(lane) {
                 *a += kv * v;
             }
@@ -156,12 +155,12 @@ fn convolve_lanes(out: &mut [f32], kernel: &[f32], taps: &[&[f32]]) {
         out[x0..x0 + BLUR_LANES].copy_from_slice(&acc);
         x0 += BLUR_LANES;
     }
-    for x in x0..n {
+    for (x, o) in out.iter_mut().enumerate().skip(x0) {
         let mut acc = 0f32;
-        for (&kv, tap) in kernel.iter().zip(taps) {
-            acc += kv * tap[x];
+        for (&kv, &start) in kernel.iter().zip(starts) {
+            acc += kv * src[start + x];
         }
-        out[x] = acc;
+        *o = acc;
     }
 }
 
@@ -254,6 +253,43 @@ mod tests {
         spike[10 * w + 11] = 1.0;
         let total: f32 = separable_blur(&spike, w, h, &k).iter().sum();
         assert!((total - 1.0).abs() < 1e-4);
+    }
+
+    #[test]
+    fn blur_gives_the_bits_of_a_pixel_by_pixel_sum_in_tap_order() {
+        // Widths below, at and past a chunk of lanes, with a remainder; kernels of 3 to 19 taps,
+        // some longer than the plane is high (the clamp then reaches both borders).
+        for (w, h) in [(1usize, 1usize), (5, 3), (31, 4), (32, 7), (45, 13), (70, 9), (97, 2)] {
+            let src: Vec<f32> = (0..w * h).map(|i| ((i * 37 % 101) as f32).sin() * 50.0 + 7.0).collect();
+            for sigma in [0.4f32, 1.0, 1.7, 3.0] {
+                let k = gaussian_kernel(sigma);
+                let r = k.len() as isize / 2;
+                let at = |x: isize, y: isize| {
+                    src[y.clamp(0, h as isize - 1) as usize * w + x.clamp(0, w as isize - 1) as usize]
+                };
+                let mut across = vec![0f32; w * h];
+                for y in 0..h as isize {
+                    for x in 0..w as isize {
+                        let mut acc = 0f32;
+                        for (i, &kv) in k.iter().enumerate() {
+                            acc += kv * at(x + i as isize - r, y);
+                        }
+                        across[y as usize * w + x as usize] = acc;
+                    }
+                }
+                let got = separable_blur(&src, w, h, &k);
+                for y in 0..h as isize {
+                    for x in 0..w as isize {
+                        let mut acc = 0f32;
+                        for (i, &kv) in k.iter().enumerate() {
+                            acc += kv * across[(y + i as isize - r).clamp(0, h as isize - 1) as usize * w + x as usize];
+                        }
+                        let g = got[y as usize * w + x as usize];
+                        assert_eq!(g.to_bits(), acc.to_bits(), "{w}×{h}, σ {sigma}, at ({x}, {y}): {g} against {acc}");
+                    }
+                }
+            }
+        }
     }
 
     #[test]
