@@ -644,11 +644,16 @@ fn precision_calibration(records: &[Record], k: usize) -> String {
     s
 }
 
+/// One row of [`miss_reasons`]: eye-points, of them with the truth as their best candidate, and
+/// per content class (in the order of `ContentClass::ALL`).
+type MissRow = (usize, usize, [usize; waferloc_synth::ContentClass::ALL.len()]);
+
 /// Why locatable eye-points were missed: the answer they got, and how many of them had the
 /// truth as their best candidate (what a sharper test, rather than better features, would win).
 fn miss_reasons(records: &[Record], k: usize, eye_size: (u32, u32)) -> String {
     // Keyed by the answer, bands of inliers by their lowest count (so that they sort by it).
-    let mut by: BTreeMap<(String, usize, String), [usize; 2]> = BTreeMap::new();
+    let classes = &waferloc_synth::ContentClass::ALL;
+    let mut by: BTreeMap<(String, usize, String), MissRow> = BTreeMap::new();
     let plain = |label: String| (label.clone(), 0, label);
     for r in records.iter().filter(|r| r.truth.locatable() && r.outcomes[k].0 == Outcome::Miss) {
         let (key, best) = match &r.trace.answers[k] {
@@ -690,14 +695,27 @@ fn miss_reasons(records: &[Record], k: usize, eye_size: (u32, u32)) -> String {
             score_pose(&r.truth, Some(found), eye_size).0 == Outcome::Hit
         });
         let e = by.entry(key).or_default();
-        e[0] += 1;
-        e[1] += at_truth as usize;
+        e.0 += 1;
+        e.1 += at_truth as usize;
+        if let Some(c) = classes.iter().position(|&c| c == r.truth.class) {
+            e.2[c] += 1;
+        }
     }
+    // A column for each class that has a miss.
+    let shown: Vec<usize> = (0..classes.len()).filter(|&c| by.values().any(|e| e.2[c] > 0)).collect();
     let mut s = String::from(
-        "## Why locatable eye-points were missed (default bases)\n\n| answer | eye-points | best candidate at the truth |\n|---|---|---|\n",
+        "## Why locatable eye-points were missed (default bases)\n\nBy the answer given, with how many had the truth as their best candidate, and by content class.\n\n| answer | eye-points | best candidate at the truth |",
     );
-    for ((_, _, k), [n, t]) in by {
-        s.push_str(&format!("| {k} | {n} | {t} |\n"));
+    for &c in &shown {
+        s.push_str(&format!(" {} |", classes[c].name()));
+    }
+    s.push_str(&format!("\n|---|---|---|{}\n", "---|".repeat(shown.len())));
+    for ((_, _, k), (n, t, per_class)) in by {
+        s.push_str(&format!("| {k} | {n} | {t} |"));
+        for &c in &shown {
+            s.push_str(&format!(" {} |", per_class[c]));
+        }
+        s.push('\n');
     }
     s.push('\n');
     s
@@ -942,7 +960,9 @@ pub fn diagnose(opts: &EvalOptions, n: u64) -> Result<()> {
             let field = (eye.width, eye.height);
             let img = GrayImage::from_u8(eye.width, eye.height, &eye.pixels).ok()?;
             let outcome = score(&eye.truth, &localizer.localize(&img).ok()?, field).0;
-            let corners = waferloc::detect_corners(&img, &cfg.detector).ok()?;
+            // The corners localization reads: of the eye-point deconvolved when it is blurred.
+            let sharpened = localizer.sharpened(&img);
+            let corners = waferloc::detect_corners(sharpened.as_ref().unwrap_or(&img), &cfg.detector).ok()?;
             let (map_pts, map_dirs) = map.points_near(&truth, field);
             let near_corner = |p: [f64; 2]| map_pts.iter().any(|&m| dist(p, m) <= 1.5);
             let to_map = |c: &waferloc::Corner| truth.apply([c.x as f64, c.y as f64]);

@@ -589,6 +589,29 @@ impl<'m> Localizer<'m> {
         Ok(self.trace(eye, prior)?.answers.pop().unwrap_or(Localization::NotFound(NotFoundReason::NoBasis)))
     }
 
+    /// The eye-point as localization reads its corners and edges: deconvolved when it is out of
+    /// focus (`LocalizerConfig::eye_sharpening`), `None` when it is read as it is.
+    ///
+    /// ```
+    /// use waferloc::{GrayImage, Localizer, LocalizerConfig, MapConfig, WaferMap};
+    /// use waferloc_features::gaussian_blur;
+    /// let blank = GrayImage::new(300, 300, vec![100.0; 300 * 300]).unwrap();
+    /// let map = WaferMap::from_image(&blank, 0.5, &MapConfig::default()).unwrap();
+    /// let localizer = Localizer::new(&map, LocalizerConfig::default()).unwrap();
+    /// // Squares of 16 px: read as they are when sharp, deconvolved when blurred by σ = 1.5 px.
+    /// let px: Vec<f32> = (0..256 * 256).map(|i| if (i % 256 / 16 + i / 256 / 16) % 2 == 0 { 40.0 } else { 200.0 }).collect();
+    /// let sharp = GrayImage::new(256, 256, px).unwrap();
+    /// assert!(localizer.sharpened(&sharp).is_none());
+    /// assert!(localizer.sharpened(&gaussian_blur(&sharp, 1.5)).is_some());
+    /// ```
+    pub fn sharpened(&self, eye: &GrayImage) -> Option<GrayImage> {
+        self.config
+            .eye_sharpening
+            .and_then(|s| Some((s, blur_sigma_px(eye)?)))
+            .filter(|&(s, blur)| blur as f64 >= s.min_blur_px)
+            .map(|(s, blur)| deconvolve(eye, blur.min(MAX_SHARPENED_BLUR_PX) * s.psf_scale as f32, s.iterations))
+    }
+
     /// The answer after each basis, with the work done.
     pub fn trace(&self, eye: &GrayImage, prior: &Prior) -> Result<Trace, Error> {
         prior.validate()?;
@@ -596,11 +619,7 @@ impl<'m> Localizer<'m> {
         let cfg = &self.config;
         let k_max = cfg.max_bases;
         let field = (eye.width(), eye.height());
-        let sharpened = cfg
-            .eye_sharpening
-            .and_then(|s| Some((s, blur_sigma_px(eye)?)))
-            .filter(|&(s, blur)| blur as f64 >= s.min_blur_px)
-            .map(|(s, blur)| deconvolve(eye, blur.min(MAX_SHARPENED_BLUR_PX) * s.psf_scale as f32, s.iterations));
+        let sharpened = self.sharpened(eye);
         let eye = sharpened.as_ref().unwrap_or(eye);
         let corners: Vec<Corner> = detect_corners(eye, &cfg.detector)?;
         let mut trace = Trace {
