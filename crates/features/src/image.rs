@@ -114,7 +114,7 @@ const BLUR_LANES: usize = 32;
 /// O(w·h·|kernel|).
 pub(crate) fn separable_blur(src: &[f32], w: usize, h: usize, kernel: &[f32]) -> Plane {
     let r = kernel.len() / 2;
-    let mut tmp = Plane::zeroed(w * h);
+    let mut tmp = Plane::empty(w * h);
     let mut padded = vec![0f32; w + 2 * r];
     let along_row: Vec<usize> = (0..kernel.len()).collect();
     for y in 0..h {
@@ -125,24 +125,23 @@ pub(crate) fn separable_blur(src: &[f32], w: usize, h: usize, kernel: &[f32]) ->
             padded[r + w + i] = row[w - 1];
         }
         // Tap k of output pixel x is padded[x + k].
-        convolve_lanes(&mut tmp[y * w..(y + 1) * w], kernel, &padded, &along_row);
+        convolve_lanes(&mut tmp, w, kernel, &padded, &along_row);
     }
-    let mut dst = Plane::zeroed(w * h);
+    let mut dst = Plane::empty(w * h);
     let mut down_column = vec![0usize; kernel.len()];
     for y in 0..h {
         // Tap k of output pixel x is row y + k − r of the first pass, clamped.
         for (k, start) in down_column.iter_mut().enumerate() {
             *start = (y as isize + k as isize - r as isize).clamp(0, h as isize - 1) as usize * w;
         }
-        convolve_lanes(&mut dst[y * w..(y + 1) * w], kernel, &tmp, &down_column);
+        convolve_lanes(&mut dst, w, kernel, &tmp, &down_column);
     }
     dst
 }
 
-/// `out[x] = Σ_k kernel[k] · src[starts[k] + x]`, summed in k order from 0, [`BLUR_LANES`] pixels
-/// at a time.
-fn convolve_lanes(out: &mut [f32], kernel: &[f32], src: &[f32], starts: &[usize]) {
-    let n = out.len();
+/// Appends `n` values to `out`, `Σ_k kernel[k] · src[starts[k] + x]` for x in `0..n`, summed in
+/// k order from 0, [`BLUR_LANES`] pixels at a time.
+fn convolve_lanes(out: &mut Plane, n: usize, kernel: &[f32], src: &[f32], starts: &[usize]) {
     let mut x0 = 0;
     while x0 + BLUR_LANES <= n {
         let mut acc = [0f32; BLUR_LANES];
@@ -152,16 +151,16 @@ fn convolve_lanes(out: &mut [f32], kernel: &[f32], src: &[f32], starts: &[usize]
                 *a += kv * v;
             }
         }
-        out[x0..x0 + BLUR_LANES].copy_from_slice(&acc);
+        out.extend_from_slice(&acc);
         x0 += BLUR_LANES;
     }
-    for (x, o) in out.iter_mut().enumerate().skip(x0) {
+    out.extend((x0..n).map(|x| {
         let mut acc = 0f32;
         for (&kv, &start) in kernel.iter().zip(starts) {
             acc += kv * src[start + x];
         }
-        *o = acc;
-    }
+        acc
+    }));
 }
 
 /// What flat areas show of `values` (a gradient energy or magnitude per pixel): its 20th
@@ -218,8 +217,8 @@ pub(crate) fn box_mean(src: &[f32], w: usize, h: usize, r: usize) -> Plane {
         add_row(y, &mut rows);
         column.iter_mut().zip(&rows[row(y)]).for_each(|(c, v)| *c += v);
     }
-    let mut out = Plane::zeroed(w * h);
-    for (y, line) in out.chunks_exact_mut(w).enumerate() {
+    let mut out = Plane::empty(w * h);
+    for y in 0..h {
         if y + r < h {
             add_row(y + r, &mut rows);
             column.iter_mut().zip(&rows[row(y + r)]).for_each(|(c, v)| *c += v);
@@ -229,9 +228,7 @@ pub(crate) fn box_mean(src: &[f32], w: usize, h: usize, r: usize) -> Plane {
         }
         let (y0, y1) = span(y, h);
         let per_row = 1.0 / (y1 - y0) as f64;
-        for ((o, c), k) in line.iter_mut().zip(&column).zip(&per_column) {
-            *o = (c * per_row * k) as f32;
-        }
+        out.extend(column.iter().zip(&per_column).map(|(c, k)| (c * per_row * k) as f32));
     }
     out
 }

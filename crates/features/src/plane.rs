@@ -8,7 +8,8 @@
 //! it from there. A pool holds at most [`POOL_BYTES`]; buffers beyond that are freed as usual.
 //!
 //! Invariant: a plane's contents never depend on the pool. [`Plane::zeroed`] clears what it
-//! takes, and collecting into a plane overwrites it.
+//! takes, [`Plane::empty`] starts empty and grows only by what is appended, and collecting into
+//! a plane overwrites it.
 
 use std::cell::RefCell;
 use std::ops::{Deref, DerefMut};
@@ -30,6 +31,23 @@ impl Plane {
         let mut v = take(n);
         v.resize(n, 0.0);
         Plane(v)
+    }
+
+    /// An empty plane with room for `n` values, for a filter that writes every value in order:
+    /// no zeros written first only to be overwritten.
+    pub(crate) fn empty(n: usize) -> Self {
+        Plane(take(n))
+    }
+
+    /// Appends `values`.
+    pub(crate) fn extend_from_slice(&mut self, values: &[f32]) {
+        self.0.extend_from_slice(values);
+    }
+}
+
+impl Extend<f32> for Plane {
+    fn extend<I: IntoIterator<Item = f32>>(&mut self, iter: I) {
+        self.0.extend(iter);
     }
 }
 
@@ -116,6 +134,15 @@ mod tests {
         drop(b);
         let c: Plane = (0..5).map(|i| i as f32).collect();
         assert_eq!(&*c, &[0.0, 1.0, 2.0, 3.0, 4.0]);
+        let ptr = c.as_ptr();
+        drop(c);
+        // An empty plane holds only what is appended, whatever its buffer held before.
+        let mut d = Plane::empty(3);
+        assert_eq!(d.as_ptr(), ptr, "the freed buffer was not reused");
+        assert!(d.is_empty());
+        d.extend_from_slice(&[9.0]);
+        d.extend([8.0, 7.0]);
+        assert_eq!(&*d, &[9.0, 8.0, 7.0]);
     }
 
     #[test]
