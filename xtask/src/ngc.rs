@@ -212,6 +212,9 @@ fn grey(pixels: &[u8]) -> Vec<f32> {
     pixels.iter().map(|&p| p as f32 / 255.0).collect()
 }
 
+/// Passes of each method over the timed eye-points, alternating.
+const TIMING_ROUNDS: usize = 3;
+
 /// Runs the comparison on `eyes` eye-points per case, `timing_eyes` of them timed one by one on
 /// one thread by both methods; writes the section "ngc" of docs/BENCHMARKS.md.
 pub fn run(root: &Path, seed: u64, map_size: (u32, u32), eyes: u64, timing_eyes: u64) -> Result<()> {
@@ -237,7 +240,8 @@ pub fn run(root: &Path, seed: u64, map_size: (u32, u32), eyes: u64, timing_eyes:
          translation by FFT (`xtask/src/ngc.rs`; map spectrum and window sums prepared in {ngc_build_s:.1} s; a \
          match needs a peak ≥ {MIN_PEAK} with no translation more than {DISTINCT_PX} px away scoring ≥ {:.0} % of \
          it). The same {eyes} eye-points per case (10 % off the map) go to both; rates over all of them, times \
-         are medians over the first {timing_eyes}, each method timed one by one on one thread in the same run.\n\n\
+         are medians over the first {timing_eyes}, each eye-point timed one by one on one thread in passes of one \
+         method at a time, {TIMING_ROUNDS} passes of each, alternating, in the same run.\n\n\
          | eye-points | method | hit (of locatable) | false alarms | miss | time median ms | NGC time / waferloc time |\n\
          |---|---|---|---|---|---|---|\n",
         report::today(),
@@ -267,16 +271,40 @@ pub fn run(root: &Path, seed: u64, map_size: (u32, u32), eyes: u64, timing_eyes:
                 GrayImage::from_u8(e.width, e.height, &e.pixels).map(|g| (g, grey(&e.pixels)))
             })
             .collect::<Result<_, _>>()?;
-        let (mut ms_w, mut ms_n) = (Vec::new(), Vec::new());
-        for (img, g) in &timed {
+        let time = |f: &mut dyn FnMut() -> Result<()>| -> Result<f64> {
             let t = Instant::now();
+            f()?;
+            Ok(t.elapsed().as_secs_f64() * 1e3)
+        };
+        let localize = |img: &GrayImage| -> Result<()> {
             std::hint::black_box(localizer.localize(img)?);
-            ms_w.push(t.elapsed().as_secs_f64() * 1e3);
-            let t = Instant::now();
+            Ok(())
+        };
+        let locate = |g: &[f32]| -> Result<()> {
             std::hint::black_box(ngc.locate(g));
-            ms_n.push(t.elapsed().as_secs_f64() * 1e3);
+            Ok(())
+        };
+        // Each method in passes of its own over the same eye-points, as the standard timing
+        // pass times waferloc, the passes alternating so that a slow spell of the machine falls
+        // on both.
+        let (mut ms_w, mut ms_n, mut ms_cold) = (Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..TIMING_ROUNDS {
+            for (img, _) in &timed {
+                ms_w.push(time(&mut || localize(img))?);
+            }
+            for (_, g) in &timed {
+                ms_n.push(time(&mut || locate(g))?);
+            }
+        }
+        // And waferloc right after each NGC call, as they came one after the other before: NGC's
+        // transforms stream the map's whole spectrum (hundreds of MB) through the caches, so the
+        // query starts with its index out of them.
+        for (img, g) in &timed {
+            locate(g)?;
+            ms_cold.push(time(&mut || localize(img))?);
         }
         let (med_w, med_n) = (quantile(&mut ms_w, 0.5), quantile(&mut ms_n, 0.5));
+        let med_cold = quantile(&mut ms_cold, 0.5);
         let locatable = pairs.iter().filter(|p| p.truth.locatable()).count();
         let count = |f: &dyn Fn(&Pair) -> bool| pairs.iter().filter(|p| f(p)).count();
         for (method, outcome, med) in
@@ -297,9 +325,11 @@ pub fn run(root: &Path, seed: u64, map_size: (u32, u32), eyes: u64, timing_eyes:
         let ngc_failed: Vec<&Pair> = pairs.iter().filter(|p| p.truth.locatable() && p.ngc != Outcome::Hit).collect();
         let rescued = ngc_failed.iter().filter(|p| p.waferloc == Outcome::Hit).count();
         notes.push_str(&format!(
-            "- {name}: of the {} locatable eye-points NGC did not hit, waferloc hit {}.\n",
+            "- {name}: of the {} locatable eye-points NGC did not hit, waferloc hit {}. Timed right after each NGC \
+             call, its caches cold, waferloc took {med_cold:.2} ms (× {:.1}).\n",
             ngc_failed.len(),
-            rate(rescued, ngc_failed.len())
+            rate(rescued, ngc_failed.len()),
+            med_n / med_cold
         ));
     }
     body.push('\n');

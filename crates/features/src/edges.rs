@@ -540,12 +540,26 @@ impl EdgeRaster {
     /// The direction bits at map point `p` (px); 0 outside the map.
     #[inline]
     pub fn mask_at(&self, p: [f64; 2]) -> u8 {
+        self.mask_of_cell(self.cell_of(p))
+    }
+
+    /// The cell holding map point `p` (px), as [`EdgeRaster::mask_of_cell`] reads it: `usize::MAX`
+    /// outside the map. With the two apart, a caller can find the cells of many points first and
+    /// then read them in a run of independent loads, whose waits for memory overlap.
+    #[inline]
+    pub fn cell_of(&self, p: [f64; 2]) -> usize {
         let c = RASTER_CELL_PX as f64;
         let (x, y) = ((p[0] + 0.5) / c, (p[1] + 0.5) / c);
         if !(x >= 0.0 && y >= 0.0 && x < self.cells_x as f64 && y < self.cells_y as f64) {
-            return 0;
+            return usize::MAX;
         }
-        self.masks[y as usize * self.cells_x as usize + x as usize]
+        y as usize * self.cells_x as usize + x as usize
+    }
+
+    /// The direction bits of cell `cell` ([`EdgeRaster::cell_of`]); 0 for `usize::MAX`.
+    #[inline]
+    pub fn mask_of_cell(&self, cell: usize) -> u8 {
+        self.masks.get(cell).copied().unwrap_or(0)
     }
 
     /// True when the map has an edge of direction `orientation` (radians, modulo 180°) at `p`.

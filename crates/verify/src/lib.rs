@@ -76,6 +76,15 @@ pub struct EyeFeatures {
 /// tolerance (the search tolerance, 3 px by default) plus a corner's shift along its bisector.
 const NEAR_PX: f64 = 5.0;
 
+/// A pose is refined only when the best two-point model of its RANSAC explains at least this
+/// share of `min_inliers` at the inlier tolerance (when RANSAC runs). Refinement widens the
+/// matching again and refits on all matches, so a pose below it still verifies now and then, but
+/// hardly ever as a pose that matters: on the quick gate 3,966 of 53,601 verifications fall below
+/// half (under 5 of 10), 29 of them would verify, and no answer changes (nor on the standard run);
+/// under 6 cuts 10,213 and changes none either, under 7 changes the reasons of three misses and
+/// under 9 costs a hit (`docs/BENCHMARKS.md`, "Hopeless poses not refined").
+const MIN_RANSAC_SUPPORT: f64 = 0.5;
+
 impl EyeFeatures {
     /// Triangulates the eye-point's feature points (eye px) of a `field` = `(w, h)` image.
     ///
@@ -254,6 +263,15 @@ pub struct Hypothesis {
 
 /// log10 of `P[X ≥ k]` for X ~ Binomial(m, p), computed in logs (no overflow for any m).
 pub fn chance_log10(k: usize, m: usize, p: f64) -> f64 {
+    // Once a falling term lies this far (in ln) below the largest, it and every later one add
+    // under half an ulp to a sum that is at least 1 (the largest term's own): the result is the
+    // same to the bit without them.
+    binomial_tail_log10(k, m, p, 40.0)
+}
+
+/// [`chance_log10`], summing the tail's terms from `k` up until one that falls lies `cutoff`
+/// below the largest (∞: every term).
+fn binomial_tail_log10(k: usize, m: usize, p: f64, cutoff: f64) -> f64 {
     if k == 0 {
         return 0.0;
     }
@@ -266,9 +284,18 @@ pub fn chance_log10(k: usize, m: usize, p: f64) -> f64 {
     let ln_choose =
         |n: usize, r: usize| ln_gamma(n as f64 + 1.0) - ln_gamma(r as f64 + 1.0) - ln_gamma((n - r) as f64 + 1.0);
     let (lp, lq) = (p.ln(), (-p).ln_1p());
-    // Sum the tail from k upwards with log-sum-exp; terms fall off fast when k > m·p.
-    let terms: Vec<f64> = (k..=m).map(|j| ln_choose(m, j) + j as f64 * lp + (m - j) as f64 * lq).collect();
-    let top = terms.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    // Sum the tail from k upwards with log-sum-exp. The terms rise to the mode and fall after it
+    // (a Binomial is log-concave), fast when k > m·p.
+    let mut terms: Vec<f64> = Vec::new();
+    let mut top = f64::NEG_INFINITY;
+    for j in k..=m {
+        let t = ln_choose(m, j) + j as f64 * lp + (m - j) as f64 * lq;
+        if t < top - cutoff && terms.last().is_some_and(|&before| t < before) {
+            break;
+        }
+        top = top.max(t);
+        terms.push(t);
+    }
     let sum: f64 = terms.iter().map(|t| (t - top).exp()).sum();
     (top + sum.ln()) / std::f64::consts::LN_10
 }
@@ -387,7 +414,8 @@ fn refine_tolerance(cfg: &VerifyConfig, round: usize, rounds: usize) -> f64 {
 /// Matches map points to eye features around the initial pose, runs RANSAC over two-point
 /// samples of those matches, then rematches and refits by least squares on all matches
 /// (`refine_rounds` times, the tolerance narrowing to the inlier tolerance). Returns `None` when
-/// fewer than `min_inliers` remain.
+/// fewer than `min_inliers` remain, or when RANSAC's best model explains too few matches to be
+/// worth refining ([`MIN_RANSAC_SUPPORT`]).
 ///
 /// # Runtime
 /// O(m log n + R·c) for m map points, n eye features, R RANSAC iterations over c matches.
@@ -451,6 +479,11 @@ pub fn verify(
             best_n = n;
             best = t;
         }
+    }
+    // (Without RANSAC, the count is the initial pose's alone, which may be right only near its
+    // basis: refinement is what carries it across the field.)
+    if cfg.ransac_iterations > 0 && (best_n as f64) < MIN_RANSAC_SUPPORT * cfg.min_inliers as f64 {
+        return None;
     }
     // Rematch, refit on all matches, repeat with a narrower tolerance.
     let mut current = best.inverse()?;
@@ -690,6 +723,14 @@ mod tests {
         assert!(off * 10 < seen.iter().filter(|&&s| s).count(), "{off} explained 6 px off");
     }
 
+    proptest::proptest! {
+        /// Stopping where the tail's terms no longer count gives the whole sum's bits.
+        #[test]
+        fn the_binomial_tail_stops_early_without_changing_a_bit(k in 0usize..400, m in 0usize..3000, p in 1e-6f64..0.999) {
+            proptest::prop_assert_eq!(chance_log10(k, m, p).to_bits(), binomial_tail_log10(k, m, p, f64::INFINITY).to_bits());
+        }
+    }
+
     #[test]
     fn binomial_tail_is_right() {
         // P[X ≥ 1] for Binomial(10, 0.1) = 1 − 0.9^10.
@@ -765,6 +806,12 @@ mod tests {
         assert!((h.transform.scale() / truth.scale() - 1.0).abs() < 0.002, "scale {}", h.transform.scale());
         assert!(refine_tolerance(&cfg, 0, 3) == 3.0 && refine_tolerance(&cfg, 2, 3) == 1.0);
         assert!(refine_tolerance(&cfg, 0, 1) == 1.0);
+        // With RANSAC, its two-point models from matches across the field find the scale, and
+        // the pose is refined however few features the rough start explains at the inlier
+        // tolerance ([`MIN_RANSAC_SUPPORT`]).
+        let with_ransac = VerifyConfig::default();
+        let h = verify(&eye, MapPoints { points: &map, directions: &[] }, &rough, &with_ransac, 1).unwrap();
+        assert!(h.inliers.len() >= 135, "{} inliers with RANSAC", h.inliers.len());
     }
 
     #[test]

@@ -248,13 +248,25 @@ fn agreeing(
     eye_to_map: &Similarity,
     to_beat: usize,
 ) -> Option<usize> {
+    const CHUNK: usize = 16;
     let turn = (eye_to_map.angle() / std::f64::consts::PI * ORIENTATION_BINS as f64) as f32;
     let mut count = 0;
-    for (left, (p, x)) in (1..=samples.len()).rev().zip(samples) {
-        if count + left <= to_beat {
-            return None;
+    let mut left = samples.len();
+    for chunk in samples.chunks(CHUNK) {
+        // A chunk's cells and the directions they must show first, then the map's bits there:
+        // the look-ups are independent, so their waits for memory overlap (the raster of a large
+        // map lies outside the caches, and the candidates' poses are all over it).
+        let mut cells = [(usize::MAX, 0u8); CHUNK];
+        for (c, (p, x)) in cells.iter_mut().zip(chunk) {
+            *c = (raster.cell_of(eye_to_map.apply(*p)), accepted_bins_at(x + turn));
         }
-        count += (raster.mask_at(eye_to_map.apply(*p)) & accepted_bins_at(x + turn) != 0) as usize;
+        for &(cell, bits) in &cells[..chunk.len()] {
+            if count + left <= to_beat {
+                return None;
+            }
+            count += (raster.mask_of_cell(cell) & bits != 0) as usize;
+            left -= 1;
+        }
     }
     (count > to_beat || to_beat == 0).then_some(count)
 }
