@@ -64,9 +64,7 @@ impl ReachGrid {
     }
 
     /// [`ReachGrid::nearest`] with the squared distance: for callers that want only the feature,
-    /// no square root. (Inlined: matching calls it once per projected map point, and a call
-    /// that returns its answer through memory cost more than the few comparisons it makes.)
-    #[inline]
+    /// no square root.
     pub(crate) fn nearest_squared(&self, points: &[[f64; 2]], q: [f64; 2]) -> Option<(usize, f64)> {
         if !(q[0] >= 0.0 && q[1] >= 0.0 && q[0] < self.field.0 && q[1] < self.field.1) {
             return None;
