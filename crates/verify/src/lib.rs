@@ -82,7 +82,8 @@ const NEAR_PX: f64 = 5.0;
 /// hardly ever as a pose that matters: on the quick gate 3,966 of 53,601 verifications fall below
 /// half (under 5 of 10), 29 of them would verify, and no answer changes (nor on the standard
 /// runs of seeds 1 and 2; seed 3 gains a hit); under 6 cuts 10,213 and changes none either,
-/// under 7 changes the reasons of three misses and under 9 costs a hit (`docs/BENCHMARKS.md`,
+/// but moves a few answers of the standard run (a hit fewer at one basis, two at two), under 7
+/// changes the reasons of three misses and under 9 costs a hit (`docs/BENCHMARKS.md`,
 /// "Hopeless poses not refined").
 const MIN_RANSAC_SUPPORT: f64 = 0.5;
 
