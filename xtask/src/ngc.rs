@@ -271,18 +271,15 @@ pub fn run(root: &Path, seed: u64, map_size: (u32, u32), eyes: u64, timing_eyes:
                 GrayImage::from_u8(e.width, e.height, &e.pixels).map(|g| (g, grey(&e.pixels)))
             })
             .collect::<Result<_, _>>()?;
-        let time = |f: &mut dyn FnMut() -> Result<()>| -> Result<f64> {
+        let localize_ms = |img: &GrayImage| -> Result<f64> {
             let t = Instant::now();
-            f()?;
+            std::hint::black_box(localizer.localize(img)?);
             Ok(t.elapsed().as_secs_f64() * 1e3)
         };
-        let localize = |img: &GrayImage| -> Result<()> {
-            std::hint::black_box(localizer.localize(img)?);
-            Ok(())
-        };
-        let locate = |g: &[f32]| -> Result<()> {
+        let locate_ms = |g: &[f32]| {
+            let t = Instant::now();
             std::hint::black_box(ngc.locate(g));
-            Ok(())
+            t.elapsed().as_secs_f64() * 1e3
         };
         // Each method in passes of its own over the same eye-points, as the standard timing
         // pass times waferloc, the passes alternating so that a slow spell of the machine falls
@@ -290,18 +287,16 @@ pub fn run(root: &Path, seed: u64, map_size: (u32, u32), eyes: u64, timing_eyes:
         let (mut ms_w, mut ms_n, mut ms_cold) = (Vec::new(), Vec::new(), Vec::new());
         for _ in 0..TIMING_ROUNDS {
             for (img, _) in &timed {
-                ms_w.push(time(&mut || localize(img))?);
+                ms_w.push(localize_ms(img)?);
             }
-            for (_, g) in &timed {
-                ms_n.push(time(&mut || locate(g))?);
-            }
+            ms_n.extend(timed.iter().map(|(_, g)| locate_ms(g)));
         }
         // And waferloc right after each NGC call, as they came one after the other before: NGC's
         // transforms stream the map's whole spectrum (hundreds of MB) through the caches, so the
         // query starts with its index out of them.
         for (img, g) in &timed {
-            locate(g)?;
-            ms_cold.push(time(&mut || localize(img))?);
+            locate_ms(g);
+            ms_cold.push(localize_ms(img)?);
         }
         let (med_w, med_n) = (quantile(&mut ms_w, 0.5), quantile(&mut ms_n, 0.5));
         let med_cold = quantile(&mut ms_cold, 0.5);
