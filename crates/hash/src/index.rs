@@ -751,7 +751,14 @@ thread_local! {
     /// Each thread's tally, kept between votes so that it is allocated and zeroed once (4 bytes
     /// a basis of the largest index the thread has voted in: 1.4 MiB for the standard map,
     /// 125 MiB for 10,000 tiles).
-    static TALLY: std::cell::Cell<Tally> = const { std::cell::Cell::new(Tally { marks: Vec::new(), touched: Vec::new() }) };
+    static TALLY: std::cell::Cell<Tally> = const { std::cell::Cell::new(Tally {
+        marks: Vec::new(),
+        touched: Vec::new(),
+        bucket_starts: Vec::new(),
+        sorted: Vec::new(),
+        local: Vec::new(),
+        counted: Vec::new(),
+    }) };
 }
 
 /// Votes per basis, counted in place: a word per basis holding the number of eye points that
@@ -761,12 +768,35 @@ thread_local! {
 /// Against sorting the ids each vote reads (which this replaced): the same votes, a query on the
 /// standard map × 0.86 the time, on 10,000 tiles no slower, though the tally there is a random
 /// access into 125 MiB per entry read (BENCHMARKS, "Sharpening blurred eye-points, and a
-/// faster vote").
+/// faster vote"). Since then, a vote whose ids span more than a core's L2 cache of words is
+/// counted in buckets of 2^16 bases, each in the same 256 KiB of words: the same votes, a query
+/// on 10,000 tiles about × 0.9 (BENCHMARKS, "Large maps' votes counted in buckets").
 #[derive(Default)]
 struct Tally {
     marks: Vec<u32>,
     /// The bases with a vote, in the order they got their first.
     touched: Vec<u32>,
+    /// Scratch of [`Self::count_bins`], kept between votes: where each bucket starts.
+    bucket_starts: Vec<usize>,
+    /// Scratch of [`Self::count_bins`]: the ids' places in their buckets with their voters,
+    /// by bucket.
+    sorted: Vec<u32>,
+    /// Scratch of [`Self::count_bins`]: the words a bucket is counted in.
+    local: Vec<u32>,
+    /// The bases counted bucket by bucket, with their votes.
+    counted: Vec<(u32, u32)>,
+}
+
+/// Counts a vote of the `point`-th voting eye point in a tally word (votes in the low 16 bits,
+/// the last voter in the high 16), unless that point has voted there already. True when the
+/// word was clear before.
+#[inline]
+fn stamp(m: &mut u32, point: u32) -> bool {
+    let clear = *m == 0;
+    if *m >> 16 != point {
+        *m = (point << 16) | ((*m & 0xffff) + 1);
+    }
+    clear
 }
 
 impl Tally {
@@ -774,6 +804,21 @@ impl Tally {
     /// a few hundred eye points at the detector's density; the rest of a vote beyond this many
     /// is not counted.)
     const MAX_VOTERS: u32 = u16::MAX as u32;
+
+    /// log2 of the bases a bucket of [`Self::count_bins`] spans: 2^16 tally words, 256 KiB,
+    /// a quarter of a core's L2 cache on this project's machine.
+    const BUCKET_BITS: u32 = 16;
+
+    /// An id's word within its bucket. (A place in a bucket and a voter share a word in
+    /// [`Self::count_bins`]: 16 bits each.)
+    const BUCKET_MASK: u32 = {
+        assert!(Self::BUCKET_BITS <= 16);
+        (1 << Self::BUCKET_BITS) - 1
+    };
+
+    /// log2 of the span of bases whose tally words a core's L2 cache holds (2^18 words, 1 MiB):
+    /// ids within it are counted in one pass.
+    const SPAN_IN_CACHE_BITS: u32 = 18;
 
     /// Makes room for `bases` bases.
     fn prepare(&mut self, bases: usize) {
@@ -787,31 +832,105 @@ impl Tally {
     fn count(&mut self, ids: &[u32], point: u32) {
         for &id in ids {
             let Some(m) = self.marks.get_mut(id as usize) else { continue };
-            if *m >> 16 != point {
-                if *m == 0 {
-                    self.touched.push(id);
-                }
-                *m = (point << 16) | ((*m & 0xffff) + 1);
+            if stamp(m, point) {
+                self.touched.push(id);
             }
         }
     }
 
     /// Counts the votes of gathered bins: bin `n`'s ids are `ids[ends[n - 1]..ends[n]]`, and
     /// the bins of voter `v` (0-based) end where `voter_ends[v]` says.
+    ///
+    /// When the ids span more tally words than a core's L2 cache holds
+    /// ([`Self::SPAN_IN_CACHE_BITS`]), they are first sorted into buckets of
+    /// [`Self::BUCKET_BITS`], stably, and counted bucket by bucket: each id is then a cache hit
+    /// where it would be a miss. Within a bucket the ids keep their
+    /// order, so the voters still come in order and every count is what the one pass gives.
     fn count_bins(&mut self, ids: &[u32], ends: &[u32], voter_ends: &[usize]) {
+        // Ids past the last bin's end belong to no bin.
+        let ids = &ids[..ends.last().map_or(0, |&e| (e as usize).min(ids.len()))];
+        let (lo, hi) = ids.iter().fold((u32::MAX, 0), |(lo, hi), &id| (lo.min(id), hi.max(id)));
+        if lo > hi || hi - lo < 1 << Self::SPAN_IN_CACHE_BITS {
+            self.for_each_voter_run(ids, ends, voter_ends, |me, run, voter| me.count(run, voter));
+            return;
+        }
+        let buckets = ((hi - lo) >> Self::BUCKET_BITS) as usize + 1;
+        let bucket_of = |id: u32| ((id - lo) >> Self::BUCKET_BITS) as usize;
+        let mut starts = std::mem::take(&mut self.bucket_starts);
+        starts.clear();
+        starts.resize(buckets + 1, 0);
+        for &id in ids {
+            starts[bucket_of(id) + 1] += 1;
+        }
+        for b in 0..buckets {
+            starts[b + 1] += starts[b];
+        }
+        // Each id's place in its bucket (high 16 bits) with its voter (low 16), at its bucket's
+        // next free slot: four bytes an id.
+        let mut sorted = std::mem::take(&mut self.sorted);
+        sorted.clear();
+        sorted.resize(ids.len(), 0);
+        let mut next = starts.clone();
+        self.for_each_voter_run(ids, ends, voter_ends, |_, run, voter| {
+            for &id in run {
+                let slot = &mut next[bucket_of(id)];
+                if let Some(s) = sorted.get_mut(*slot) {
+                    *s = ((id - lo) & Self::BUCKET_MASK) << 16 | voter;
+                }
+                *slot += 1;
+            }
+        });
+        // Each bucket counted in the same few words, which stay in the cache, then moved out.
+        let mut local = std::mem::take(&mut self.local);
+        local.resize(1 << Self::BUCKET_BITS, 0);
+        let mut in_bucket = Vec::new();
+        for b in 0..buckets {
+            let first = lo + ((b as u32) << Self::BUCKET_BITS);
+            for &place_voter in sorted.get(starts[b]..starts[b + 1]).unwrap_or_default() {
+                let place = place_voter >> 16;
+                // Ids beyond the index are ignored, as in one pass.
+                let in_index = ((first + place) as usize) < self.marks.len();
+                let Some(m) = local.get_mut(place as usize).filter(|_| in_index) else { continue };
+                if stamp(m, place_voter & 0xffff) {
+                    in_bucket.push(place);
+                }
+            }
+            for place in in_bucket.drain(..) {
+                if let Some(m) = local.get_mut(place as usize) {
+                    self.counted.push((first + place, *m & 0xffff));
+                    *m = 0;
+                }
+            }
+        }
+        self.local = local;
+        self.bucket_starts = starts;
+        self.sorted = sorted;
+    }
+
+    /// Hands `f` each gathered bin's ids with its voter (1-based), in order.
+    fn for_each_voter_run(
+        &mut self,
+        ids: &[u32],
+        ends: &[u32],
+        voter_ends: &[usize],
+        mut f: impl FnMut(&mut Self, &[u32], u32),
+    ) {
         let (mut voter, mut start) = (0, 0);
         for (n, &end) in ends.iter().enumerate() {
             while voter_ends.get(voter).is_some_and(|&e| e <= n) {
                 voter += 1;
             }
             let end = (end as usize).clamp(start, ids.len());
-            self.count(ids.get(start..end).unwrap_or_default(), voter as u32 + 1);
+            f(self, ids.get(start..end).unwrap_or_default(), voter as u32 + 1);
             start = end;
         }
     }
 
     /// Hands each basis with a vote and its count to `f`, and clears the tally.
     fn drain(&mut self, mut f: impl FnMut(u32, u32)) {
+        for (id, votes) in self.counted.drain(..) {
+            f(id, votes);
+        }
         for &id in &self.touched {
             if let Some(m) = self.marks.get_mut(id as usize) {
                 f(id, *m & 0xffff);
@@ -956,6 +1075,42 @@ mod tests {
         let mut got = Vec::new();
         tally.drain(|b, v| got.push((b, v)));
         assert_eq!(got, vec![(15, 1), (3, 1)]);
+    }
+
+    proptest::proptest! {
+        /// Bins whose ids span many buckets are counted bucket by bucket; the counts are those
+        /// of one pass over the bins in order.
+        #[test]
+        fn a_tally_counted_in_buckets_gives_the_counts_of_one_pass(
+            bins in proptest::collection::vec(
+                proptest::collection::vec(proptest::prop_oneof![0u32..40, 0u32..300_000, 299_990u32..300_000], 0..30),
+                0..60,
+            ),
+            voters in proptest::collection::vec(0usize..6, 0..60),
+        ) {
+            let (mut ids, mut ends) = (Vec::new(), Vec::new());
+            for b in &bins {
+                ids.extend_from_slice(b);
+                ends.push(ids.len() as u32);
+            }
+            // Each voter's bins end where the running sum of its bin count says.
+            let mut voter_ends: Vec<usize> = voters.iter().scan(0, |e, &n| { *e = (*e + n).min(bins.len()); Some(*e) }).collect();
+            voter_ends.push(bins.len());
+            let drained = |tally: &mut Tally| {
+                let mut got = Vec::new();
+                tally.drain(|b, v| got.push((b, v)));
+                got.sort_unstable();
+                got
+            };
+            let mut tally = Tally::default();
+            tally.prepare(300_000);
+            tally.count_bins(&ids, &ends, &voter_ends);
+            let bucketed = drained(&mut tally);
+            tally.for_each_voter_run(&ids, &ends, &voter_ends, |me, run, voter| me.count(run, voter));
+            let one_pass = drained(&mut tally);
+            proptest::prop_assert_eq!(bucketed, one_pass);
+            proptest::prop_assert!(tally.marks.iter().all(|&m| m == 0));
+        }
     }
 
     #[test]
