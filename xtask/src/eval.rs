@@ -962,7 +962,7 @@ pub fn diagnose(opts: &EvalOptions, n: u64) -> Result<()> {
             let outcome = score(&eye.truth, &localizer.localize(&img).ok()?, field).0;
             // The corners localization reads: of the eye-point deconvolved when it is blurred.
             let sharpened = localizer.sharpened(&img);
-            let corners = waferloc::detect_corners(sharpened.as_ref().unwrap_or(&img), &cfg.detector).ok()?;
+            let corners = localizer.eye_corners(sharpened.as_ref().unwrap_or(&img)).ok()?;
             let (map_pts, map_dirs) = map.points_near(&truth, field);
             let near_corner = |p: [f64; 2]| map_pts.iter().any(|&m| dist(p, m) <= 1.5);
             let to_map = |c: &waferloc::Corner| truth.apply([c.x as f64, c.y as f64]);

@@ -36,6 +36,7 @@ mod tiles;
 pub use image_io::{decode_image, read_image, read_image_limited, ImageError, DEFAULT_MAX_DECODE_BYTES};
 pub use localize::{
     Found, Localization, Localizer, LocalizerConfig, NotFoundReason, Prior, SharedError, Sharpening, Trace, Window,
+    EYE_MIN_STRENGTH,
 };
 pub use map::{MapConfig, WaferMap};
 pub use mapfile::{frame_payload, MapFileError, FORMAT_VERSION, MAGIC};

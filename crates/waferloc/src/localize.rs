@@ -20,8 +20,18 @@ use crate::Error;
 /// How the localizer works. Defaults are the tuned ones of the standard benchmark.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct LocalizerConfig {
-    /// Corner detection in the eye-point.
+    /// Corner detection in the eye-point. The default is the map's detector
+    /// ([`DetectorConfig::default`]) taking corners down to half its least response
+    /// ([`EYE_MIN_STRENGTH`]); [`LocalizerConfig::firm_corners_per_cell`] says where the fainter
+    /// ones are kept.
     pub detector: DetectorConfig,
+    /// In a cell of the detector (`detector.cell_px`) that holds at least this many corners of
+    /// the map's least response ([`DetectorConfig::default`]'s `min_strength`, 0.12), the
+    /// eye-point's fainter corners are dropped: they serve where the view is sparse (pads, marks,
+    /// a blurred or faint layer), and elsewhere cost time. 0 drops them everywhere. Default 5
+    /// (`docs/BENCHMARKS.md`, "Fainter corners where the eye-point is sparse").
+    #[serde(default = "default_firm_corners_per_cell")]
+    pub firm_corners_per_cell: usize,
     /// Voting.
     pub vote: VoteConfig,
     /// Verification.
@@ -135,6 +145,10 @@ fn default_ambiguity_settle_log10() -> Option<f64> {
     Some(-6.0)
 }
 
+fn default_firm_corners_per_cell() -> usize {
+    5
+}
+
 fn default_early_stop_explained() -> f64 {
     0.3
 }
@@ -192,10 +206,18 @@ fn default_edge_screened_candidates() -> usize {
     100
 }
 
+/// The least normalised corner response in the eye-point, by default: half the map's 0.12. The
+/// map is a clean image, and its weak corners are noise or debris. An eye-point's corners are
+/// weakened by its variation (blur, noise, obliteration, process), and a corner the map has is
+/// worth finding even when it comes out faint (`docs/BENCHMARKS.md`, "Fainter corners where the
+/// eye-point is sparse").
+pub const EYE_MIN_STRENGTH: f32 = 0.06;
+
 impl Default for LocalizerConfig {
     fn default() -> Self {
         Self {
-            detector: DetectorConfig::default(),
+            detector: DetectorConfig { min_strength: EYE_MIN_STRENGTH, ..DetectorConfig::default() },
+            firm_corners_per_cell: default_firm_corners_per_cell(),
             vote: VoteConfig::default(),
             verify: VerifyConfig::default(),
             max_bases: 8,
@@ -612,6 +634,27 @@ impl<'m> Localizer<'m> {
             .map(|(s, blur)| deconvolve(eye, blur.min(MAX_SHARPENED_BLUR_PX) * s.psf_scale as f32, s.iterations))
     }
 
+    /// The corners localization reads in `eye` (the image it reads: see
+    /// [`Localizer::sharpened`]): the detector's, without the faint ones of cells that hold
+    /// enough firm ones ([`LocalizerConfig::firm_corners_per_cell`]).
+    pub fn eye_corners(&self, eye: &GrayImage) -> Result<Vec<Corner>, Error> {
+        let cfg = &self.config;
+        let mut corners = detect_corners(eye, &cfg.detector)?;
+        let firm = DetectorConfig::default().min_strength;
+        let cell = cfg.detector.cell_px.max(1) as f32;
+        let cols = (eye.width() as f32 / cell).ceil() as usize + 1;
+        let cell_of = |c: &Corner| (c.y / cell) as usize * cols + (c.x / cell) as usize;
+        let mut firm_in = vec![0usize; cols * ((eye.height() as f32 / cell).ceil() as usize + 1)];
+        for c in corners.iter().filter(|c| c.strength >= firm) {
+            if let Some(n) = firm_in.get_mut(cell_of(c)) {
+                *n += 1;
+            }
+        }
+        corners
+            .retain(|c| c.strength >= firm || firm_in.get(cell_of(c)).is_some_and(|&n| n < cfg.firm_corners_per_cell));
+        Ok(corners)
+    }
+
     /// The answer after each basis, with the work done.
     pub fn trace(&self, eye: &GrayImage, prior: &Prior) -> Result<Trace, Error> {
         prior.validate()?;
@@ -621,7 +664,7 @@ impl<'m> Localizer<'m> {
         let field = (eye.width(), eye.height());
         let sharpened = self.sharpened(eye);
         let eye = sharpened.as_ref().unwrap_or(eye);
-        let corners: Vec<Corner> = detect_corners(eye, &cfg.detector)?;
+        let corners = self.eye_corners(eye)?;
         let mut trace = Trace {
             answers: Vec::with_capacity(k_max),
             eye_features: corners.len(),

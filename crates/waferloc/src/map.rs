@@ -16,8 +16,9 @@ use crate::Error;
 /// How a map is built.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MapConfig {
-    /// Corner detection on the map. The default is the eye-points' own detector
-    /// ([`DetectorConfig::default`]: up to 20 corners per 64-px cell).
+    /// Corner detection on the map. The default is [`DetectorConfig::default`]: up to 20
+    /// corners per 64-px cell, of normalised response at least 0.12 (the eye-points' detector
+    /// takes fainter ones where they are few: [`crate::EYE_MIN_STRENGTH`]).
     pub detector: DetectorConfig,
     /// The index.
     pub index: IndexConfig,
