@@ -776,7 +776,7 @@ struct Tally {
     marks: Vec<u32>,
     /// The bases with a vote, in the order they got their first.
     touched: Vec<u32>,
-    /// Scratch of [`Self::count_bins`], kept between votes: where each bucket starts.
+    /// Scratch of [`Self::count_bins`], kept between votes: where each bucket starts (then ends).
     bucket_starts: Vec<usize>,
     /// Scratch of [`Self::count_bins`]: the ids' places in their buckets with their voters,
     /// by bucket.
@@ -856,21 +856,22 @@ impl Tally {
         }
         let buckets = ((hi - lo) >> Self::BUCKET_BITS) as usize + 1;
         let bucket_of = |id: u32| ((id - lo) >> Self::BUCKET_BITS) as usize;
-        let mut starts = std::mem::take(&mut self.bucket_starts);
-        starts.clear();
-        starts.resize(buckets + 1, 0);
+        // Where each bucket starts: its ids counted, then summed over the buckets before it.
+        let mut next = std::mem::take(&mut self.bucket_starts);
+        next.clear();
+        next.resize(buckets, 0);
         for &id in ids {
-            starts[bucket_of(id) + 1] += 1;
+            next[bucket_of(id)] += 1;
         }
-        for b in 0..buckets {
-            starts[b + 1] += starts[b];
+        let mut total = 0;
+        for n in next.iter_mut() {
+            (*n, total) = (total, total + *n);
         }
         // Each id's place in its bucket (high 16 bits) with its voter (low 16), at its bucket's
-        // next free slot: four bytes an id.
+        // next free slot: four bytes an id. Then `next[b]` is where bucket `b` ends.
         let mut sorted = std::mem::take(&mut self.sorted);
         sorted.clear();
         sorted.resize(ids.len(), 0);
-        let mut next = starts.clone();
         self.for_each_voter_run(ids, ends, voter_ends, |_, run, voter| {
             for &id in run {
                 let slot = &mut next[bucket_of(id)];
@@ -880,30 +881,33 @@ impl Tally {
                 *slot += 1;
             }
         });
-        // Each bucket counted in the same few words, which stay in the cache, then moved out.
+        // Each bucket counted in the same few words, which stay in the cache, then read out and
+        // cleared in a second walk over the bucket.
         let mut local = std::mem::take(&mut self.local);
         local.resize(1 << Self::BUCKET_BITS, 0);
-        let mut in_bucket = Vec::new();
-        for b in 0..buckets {
+        let mut start = 0;
+        for (b, &end) in next.iter().enumerate() {
             let first = lo + ((b as u32) << Self::BUCKET_BITS);
-            for &place_voter in sorted.get(starts[b]..starts[b + 1]).unwrap_or_default() {
+            let bucket = sorted.get(start..end).unwrap_or_default();
+            start = end;
+            for &place_voter in bucket {
                 let place = place_voter >> 16;
                 // Ids beyond the index are ignored, as in one pass.
                 let in_index = ((first + place) as usize) < self.marks.len();
-                let Some(m) = local.get_mut(place as usize).filter(|_| in_index) else { continue };
-                if stamp(m, place_voter & 0xffff) {
-                    in_bucket.push(place);
+                if let Some(m) = local.get_mut(place as usize).filter(|_| in_index) {
+                    stamp(m, place_voter & 0xffff);
                 }
             }
-            for place in in_bucket.drain(..) {
-                if let Some(m) = local.get_mut(place as usize) {
+            for &place_voter in bucket {
+                let place = place_voter >> 16;
+                if let Some(m) = local.get_mut(place as usize).filter(|m| **m != 0) {
                     self.counted.push((first + place, *m & 0xffff));
                     *m = 0;
                 }
             }
         }
         self.local = local;
-        self.bucket_starts = starts;
+        self.bucket_starts = next;
         self.sorted = sorted;
     }
 

@@ -26,7 +26,7 @@ pub struct LocalizerConfig {
     /// ones are kept.
     pub detector: DetectorConfig,
     /// In a cell of the detector (`detector.cell_px`) that holds at least this many corners of
-    /// the map's least response ([`DetectorConfig::default`]'s `min_strength`, 0.12), the
+    /// the map's least response (its detector's `min_strength`, 0.12 by default), the
     /// eye-point's fainter corners are dropped: they serve where the view is sparse (pads, marks,
     /// a blurred or faint layer), and elsewhere cost time. 0 drops them everywhere. Default 5
     /// (`docs/BENCHMARKS.md`, "Fainter corners where the eye-point is sparse").
@@ -640,7 +640,7 @@ impl<'m> Localizer<'m> {
     pub fn eye_corners(&self, eye: &GrayImage) -> Result<Vec<Corner>, Error> {
         let cfg = &self.config;
         let mut corners = detect_corners(eye, &cfg.detector)?;
-        let firm = DetectorConfig::default().min_strength;
+        let firm = self.map.config().detector.min_strength;
         let cell = cfg.detector.cell_px.max(1) as f32;
         let cols = (eye.width() as f32 / cell).ceil() as usize + 1;
         let cell_of = |c: &Corner| (c.y / cell) as usize * cols + (c.x / cell) as usize;
