@@ -17,6 +17,7 @@ mod ngc;
 mod progress;
 mod report;
 mod scale;
+mod selfsim;
 mod synth;
 
 use std::path::PathBuf;
@@ -104,6 +105,11 @@ enum Task {
         /// Instead of the evaluation, trace where localization fails on N locatable eye-points.
         #[arg(long)]
         diagnose: Option<u64>,
+        /// Instead of the evaluation, ask the clean map which of the locatable eye-points among the
+        /// first N it repeats within 256 px (so that no method could tell where they are), and
+        /// how waferloc answers each kind; writes target/eval/self-similarity.md.
+        #[arg(long)]
+        self_similar: Option<u64>,
         /// Instead of the evaluation, localize N eye-points that must never be found (off-map,
         /// noise, flat and blank fields, heavy obliteration) and count the false alarms.
         #[arg(long)]
@@ -226,6 +232,9 @@ fn main() -> Result<()> {
             }
             synth::write_dataset(&out, SynthConfig { seed, map_size, ..SynthConfig::default() }, eyes, true)
         }
+        Task::Eval { seed, map_size, self_similar: Some(n), variation, .. } => {
+            selfsim::run(&project_root(), seed, map_size, n, variation)
+        }
         Task::Eval { seed, map_size, negatives: Some(n), edges, .. } => {
             negatives::run(&project_root(), seed, n, map_size, edges.options())
         }
@@ -268,6 +277,7 @@ fn main() -> Result<()> {
             quick,
             diagnose: None,
             negatives: None,
+            self_similar: None,
             variation,
             screen,
             pool,

@@ -127,16 +127,22 @@ impl NgcMatcher {
         Ok(Self { width, height, eye, map_spectrum, window_sum, window_sum_sq, row_fwd, col_fwd, row_inv, col_inv })
     }
 
-    /// Correlates one eye-point (grey levels, row-major `ew × eh`) with the map.
-    pub fn locate(&self, eye: &[f32]) -> NgcAnswer {
+    /// The translations an eye-point can take on the map: `(width − ew + 1, height − eh + 1)`.
+    pub fn translations(&self) -> (usize, usize) {
+        (self.width - self.eye.0 + 1, self.height - self.eye.1 + 1)
+    }
+
+    /// The correlation coefficient of one eye-point (grey levels, row-major `ew × eh`) at every
+    /// translation of the map, row-major over [`translations`](Self::translations); `None` for a
+    /// flat eye-point. Translations over a flat window of the map score 0.
+    pub fn surface(&self, eye: &[f32]) -> Option<Vec<f32>> {
         let (w, h) = (self.width, self.height);
         let (ew, eh) = self.eye;
         let n = (ew * eh) as f64;
         let mean = eye.iter().map(|&v| v as f64).sum::<f64>() / n;
         let norm = eye.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>().sqrt();
-        let none = NgcAnswer { peak: 0.0, second: 0.0, centre: [f64::NAN; 2] };
         if norm < 1e-6 {
-            return none;
+            return None;
         }
         // Spectrum of the zero-padded, mean-free eye-point, in the map spectrum's layout.
         let mut buf = vec![Complex32::default(); w * h];
@@ -157,7 +163,7 @@ impl NgcMatcher {
         transpose(&spec, h, w, &mut buf);
         self.row_inv.process(&mut buf);
         let scale = 1.0 / (w * h) as f64;
-        let (vw, vh) = (w - ew + 1, h - eh + 1);
+        let (vw, vh) = self.translations();
         let mut ncc = vec![0f32; vw * vh];
         for v in 0..vh {
             for u in 0..vw {
@@ -168,6 +174,16 @@ impl NgcMatcher {
                 }
             }
         }
+        Some(ncc)
+    }
+
+    /// Correlates one eye-point (grey levels, row-major `ew × eh`) with the map.
+    pub fn locate(&self, eye: &[f32]) -> NgcAnswer {
+        let (ew, eh) = self.eye;
+        let Some(ncc) = self.surface(eye) else {
+            return NgcAnswer { peak: 0.0, second: 0.0, centre: [f64::NAN; 2] };
+        };
+        let (vw, vh) = self.translations();
         let (best, peak) = ncc.iter().enumerate().fold((0, f32::MIN), |b, (k, &c)| if c > b.1 { (k, c) } else { b });
         let (bu, bv) = (best % vw, best / vw);
         let second = ncc
@@ -334,11 +350,11 @@ pub fn run(root: &Path, seed: u64, map_size: (u32, u32), eyes: u64, timing_eyes:
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     /// A map of lightly smoothed noise: every window differs from every other.
-    fn texture(w: usize, h: usize) -> Vec<f32> {
+    pub(crate) fn texture(w: usize, h: usize) -> Vec<f32> {
         let mut state = 0x2545_f491_4f6c_dd1du64;
         let raw: Vec<f32> = (0..w * h)
             .map(|_| {
