@@ -1,5 +1,6 @@
 //! `cargo xtask eval --self-similar N`: which locatable eye-points the map itself repeats, so that
-//! no method could tell where they are, and how waferloc answers each kind.
+//! no method could tell where they are, which hold too few corners to be found from corners, and
+//! how waferloc answers each kind.
 //!
 //! The benchmark calls an eye-point locatable when it lies on the map and mostly sees neither
 //! blank nor array content (`EyeTruth::locatable`). That says nothing of the view as a whole: a
@@ -13,6 +14,9 @@
 //! answers are "ambiguous" or "not found". When the box *inside* the view has none, the view is
 //! unique under translation, and a perfect method finds it. The views between are undetermined.
 //! Copies farther than [`SEARCH_PX`], or turned by a quarter turn, are not looked for.
+//!
+//! It also counts the map's corners inside each view's footprint: a view that holds fewer than a
+//! pose's least inliers cannot be found from corners at all, however well they are detected.
 
 use std::fs;
 use std::path::Path;
@@ -20,7 +24,7 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use rayon::prelude::*;
 use serde::Serialize;
-use waferloc::{GrayImage, Localization, Localizer, LocalizerConfig, MapConfig};
+use waferloc::{GrayImage, Localization, Localizer, LocalizerConfig, MapConfig, Similarity};
 use waferloc_synth::{ContentClass, SynthConfig, VariationConfig, Wafer};
 
 use crate::eval::{build_map, rate, score, truth_centre, Outcome};
@@ -45,6 +49,8 @@ struct Row {
     inner_copy: f32,
     /// Best score of a copy of the box holding the view.
     outer_copy: f32,
+    /// The map's corners (its features) inside the view's footprint.
+    map_corners: usize,
 }
 
 /// The best zero-mean NCC of a translated copy of the map's box `[x0, y0, x1, y1)` (map px) within
@@ -122,7 +128,19 @@ pub fn run(root: &Path, seed: u64, map_size: (u32, u32), n: u64, variation: Vari
             let half_out = side * k / 2.0 + 1.0;
             let inner = pixel_box([c[0] - half_in, c[1] - half_in], [c[0] + half_in, c[1] + half_in], dims);
             let outer = pixel_box([c[0] - half_out, c[1] - half_out], [c[0] + half_out, c[1] + half_out], dims);
+            // The map's corners that the view holds: those the truth maps into its field.
+            let pose = Similarity::from_array(t);
+            let to_eye = pose.inverse().context("a degenerate truth")?;
+            let (w, h) = (size.0 as f64, size.1 as f64);
+            let map_corners = map
+                .points_near(&pose, size)
+                .0
+                .into_iter()
+                .map(|p| to_eye.apply(p))
+                .filter(|e| e[0] >= -0.5 && e[1] >= -0.5 && e[0] <= w - 0.5 && e[1] <= h - 0.5)
+                .count();
             Ok(Row {
+                map_corners,
                 id: i,
                 class: eye.truth.class,
                 answer,
@@ -177,8 +195,21 @@ fn table(seed: u64, n: u64, rows: &[Row]) -> String {
         let unique: Vec<&Row> = rows.iter().filter(|r| r.inner_copy < t).collect();
         s.push_str(&line(format!("unique: no inner copy ≥ {t}"), &unique));
     }
+    s.push_str(
+        "\nThe same eye-points by the map's corners inside the view's footprint (a pose needs 10 inliers to verify):\n\n\
+         | map corners in the view | eye-points | hit | ambiguous | not found | false alarm | logic / routing / pads / marks |\n\
+         |---|---|---|---|---|---|---|\n",
+    );
+    for w in CORNER_BINS.windows(2) {
+        let set: Vec<&Row> = rows.iter().filter(|r| (w[0]..w[1]).contains(&r.map_corners)).collect();
+        let name = if w[1] == usize::MAX { format!("{} or more", w[0]) } else { format!("{}–{}", w[0], w[1] - 1) };
+        s.push_str(&line(name, &set));
+    }
     s
 }
+
+/// Bounds of the table's bins of map corners per view.
+const CORNER_BINS: [usize; 7] = [0, 10, 20, 40, 80, 160, usize::MAX];
 
 #[cfg(test)]
 mod tests {
