@@ -9,7 +9,7 @@ use anyhow::{bail, Context, Result};
 use rayon::prelude::*;
 use serde::Serialize;
 use waferloc::{GrayImage, Localization, Localizer, LocalizerConfig, MapConfig, Trace, WaferMap};
-use waferloc_synth::{AppliedVariation, EyeTruth, SynthConfig, VariationConfig, VariationKind, Wafer};
+use waferloc_synth::{AppliedVariation, ContentClass, EyeTruth, SynthConfig, VariationConfig, VariationKind, Wafer};
 
 use crate::{progress, report};
 use waferloc_picture as draw;
@@ -170,6 +170,100 @@ struct Record {
     trace: Trace,
     /// Per K: outcome and centre error.
     outcomes: Vec<(Outcome, Option<f64>)>,
+    /// The map's corners inside the view's footprint, for an eye-point on the map.
+    map_corners: Option<usize>,
+}
+
+/// The map's corners (its features) inside the footprint the truth gives an eye-point of
+/// `eye_size`: what a pose of it could at best have as inliers. `None` off the map.
+pub(crate) fn map_corners_in_view(map: &WaferMap, truth: &EyeTruth, eye_size: (u32, u32)) -> Option<usize> {
+    let pose = waferloc::Similarity::from_array(truth.transform?);
+    let to_eye = pose.inverse()?;
+    let (w, h) = (eye_size.0 as f64, eye_size.1 as f64);
+    let inside = |e: [f64; 2]| e[0] >= -0.5 && e[1] >= -0.5 && e[0] <= w - 0.5 && e[1] <= h - 0.5;
+    Some(map.points_near(&pose, eye_size).0.into_iter().filter(|&p| inside(to_eye.apply(p))).count())
+}
+
+/// How an answer to a locatable eye-point is tallied: "hit", "false alarm", "ambiguous" or
+/// "not found".
+pub(crate) fn answer_kind(outcome: Outcome, answer: &Localization) -> &'static str {
+    match (outcome, answer) {
+        (Outcome::Hit, _) => "hit",
+        (Outcome::FalseAlarm, _) => "false alarm",
+        (_, Localization::Ambiguous { .. }) => "ambiguous",
+        _ => "not found",
+    }
+}
+
+/// Bounds of the bins of map corners per view.
+const CORNER_BINS: [usize; 7] = [0, 10, 20, 40, 80, 160, usize::MAX];
+
+/// A locatable eye-point's answer, for the tables that split answers by what the map offers.
+#[derive(Serialize)]
+pub(crate) struct Answered {
+    /// The map's corners in the view ([`map_corners_in_view`]).
+    pub map_corners: usize,
+    /// [`answer_kind`].
+    pub answer: &'static str,
+    /// What the view mostly sees.
+    pub class: ContentClass,
+}
+
+/// The header of a table of [`answers_row`]s whose first column is `what`.
+pub(crate) fn answers_header(what: &str) -> String {
+    format!(
+        "| {what} | eye-points | hit | ambiguous | not found | false alarm | logic / routing / pads / marks |\n\
+         |---|---|---|---|---|---|---|\n"
+    )
+}
+
+/// One row of such a table: the answers of `set`, named `name`.
+pub(crate) fn answers_row(name: &str, set: &[&Answered]) -> String {
+    let count = |a: &str| set.iter().filter(|r| r.answer == a).count();
+    let classes = [ContentClass::Logic, ContentClass::Routing, ContentClass::Pads, ContentClass::Marks]
+        .map(|c| set.iter().filter(|r| r.class == c).count().to_string())
+        .join(" / ");
+    format!(
+        "| {name} | {} | {} | {} | {} | {} | {classes} |\n",
+        set.len(),
+        rate(count("hit"), set.len()),
+        count("ambiguous"),
+        count("not found"),
+        count("false alarm"),
+    )
+}
+
+/// The answers by the map's corners in the view: a markdown table.
+pub(crate) fn map_corners_table(rows: &[&Answered]) -> String {
+    let mut s = answers_header("map corners in the view");
+    for w in CORNER_BINS.windows(2) {
+        let set: Vec<&Answered> = rows.iter().copied().filter(|r| (w[0]..w[1]).contains(&r.map_corners)).collect();
+        let name = if w[1] == usize::MAX { format!("{} or more", w[0]) } else { format!("{}–{}", w[0], w[1] - 1) };
+        s.push_str(&answers_row(&name, &set));
+    }
+    s
+}
+
+/// The report's section of hits by the map's corners in the view.
+fn corners_section(records: &[Record], k: usize) -> String {
+    let rows: Vec<Answered> = records
+        .iter()
+        .filter(|r| r.truth.locatable())
+        .filter_map(|r| {
+            let answer = answer_kind(r.outcomes[k].0, &r.trace.answers[k]);
+            Some(Answered { map_corners: r.map_corners?, answer, class: r.truth.class })
+        })
+        .collect();
+    let few = rows.iter().filter(|r| r.map_corners < CORNER_BINS[1]).count();
+    format!(
+        "## By the map's corners in the view (default bases)\n\nThe map's own corners inside each locatable view's footprint: a pose needs {} inliers to verify, so a view with fewer cannot be found from corners however well they are detected ({} of {}, {:.2} %, hold fewer than {}).\n\n{}\n",
+        LocalizerConfig::default().verify.min_inliers,
+        few,
+        rows.len(),
+        100.0 * few as f64 / rows.len().max(1) as f64,
+        CORNER_BINS[1],
+        map_corners_table(&rows.iter().collect::<Vec<_>>())
+    )
 }
 
 /// Wilson 95 % interval of `k` successes in `n`.
@@ -218,8 +312,9 @@ fn run_pass(wafer: &Wafer, localizer: &Localizer, eyes: u64, label: &str) -> Res
             let img = GrayImage::from_u8(eye.width, eye.height, &eye.pixels)?;
             let trace = localizer.trace(&img, &waferloc::Prior::default())?;
             let outcomes = trace.answers.iter().map(|a| score(&eye.truth, a, size)).collect();
+            let map_corners = map_corners_in_view(localizer.map(), &eye.truth, size);
             bar.inc(1);
-            Ok(Record { truth: eye.truth, trace, outcomes })
+            Ok(Record { truth: eye.truth, trace, outcomes, map_corners })
         })
         .collect::<Result<Vec<_>>>();
     bar.finish_and_clear();
@@ -404,6 +499,7 @@ pub fn run(root: &Path, opts: &EvalOptions) -> Result<()> {
         records.iter().map(|r| r.trace.verifications as f64).sum::<f64>() / n,
     ));
     md.push_str(&class_table(&records, k0 - 1));
+    md.push_str(&corners_section(&records, k0 - 1));
     md.push_str(&miss_reasons(&records, k0 - 1, wafer.config().eye_size));
     let (strength_md, strength_bars) = strength_table(&records, k0 - 1);
     md.push_str(&strength_md);

@@ -24,10 +24,13 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use rayon::prelude::*;
 use serde::Serialize;
-use waferloc::{GrayImage, Localization, Localizer, LocalizerConfig, MapConfig, Similarity};
-use waferloc_synth::{ContentClass, SynthConfig, VariationConfig, Wafer};
+use waferloc::{GrayImage, Localizer, LocalizerConfig, MapConfig};
+use waferloc_synth::{SynthConfig, VariationConfig, Wafer};
 
-use crate::eval::{build_map, rate, score, truth_centre, Outcome};
+use crate::eval::{
+    answer_kind, answers_header, answers_row, build_map, map_corners_in_view, map_corners_table, score, truth_centre,
+    Answered,
+};
 use crate::ngc::NgcMatcher;
 use crate::progress;
 
@@ -42,15 +45,12 @@ const THRESHOLDS: [f32; 4] = [0.999, 0.99, 0.95, 0.9];
 #[derive(Serialize)]
 struct Row {
     id: u64,
-    class: ContentClass,
-    /// "hit", "false alarm", "ambiguous" or "not found".
-    answer: &'static str,
+    #[serde(flatten)]
+    answered: Answered,
     /// Best score of a copy of the box inside the view (0 when the box is flat).
     inner_copy: f32,
     /// Best score of a copy of the box holding the view.
     outer_copy: f32,
-    /// The map's corners (its features) inside the view's footprint.
-    map_corners: usize,
 }
 
 /// The best zero-mean NCC of a translated copy of the map's box `[x0, y0, x1, y1)` (map px) within
@@ -113,12 +113,7 @@ pub fn run(root: &Path, seed: u64, map_size: (u32, u32), n: u64, variation: Vari
         .map(|(i, eye, t, c)| -> Result<Row> {
             let img = GrayImage::from_u8(eye.width, eye.height, &eye.pixels)?;
             let answer = localizer.localize(&img)?;
-            let answer = match (score(&eye.truth, &answer, size).0, &answer) {
-                (Outcome::Hit, _) => "hit",
-                (Outcome::FalseAlarm, _) => "false alarm",
-                (_, Localization::Ambiguous { .. }) => "ambiguous",
-                _ => "not found",
-            };
+            let answer = answer_kind(score(&eye.truth, &answer, size).0, &answer);
             // The footprint is a square of side `field · scale` turned by the truth's angle: the
             // axis-aligned square inside it has side `field · scale / k`, the one holding it
             // `field · scale · k`, with k = |cos| + |sin|; a pixel to spare each way.
@@ -128,22 +123,10 @@ pub fn run(root: &Path, seed: u64, map_size: (u32, u32), n: u64, variation: Vari
             let half_out = side * k / 2.0 + 1.0;
             let inner = pixel_box([c[0] - half_in, c[1] - half_in], [c[0] + half_in, c[1] + half_in], dims);
             let outer = pixel_box([c[0] - half_out, c[1] - half_out], [c[0] + half_out, c[1] + half_out], dims);
-            // The map's corners that the view holds: those the truth maps into its field.
-            let pose = Similarity::from_array(t);
-            let to_eye = pose.inverse().context("a degenerate truth")?;
-            let (w, h) = (size.0 as f64, size.1 as f64);
-            let map_corners = map
-                .points_near(&pose, size)
-                .0
-                .into_iter()
-                .map(|p| to_eye.apply(p))
-                .filter(|e| e[0] >= -0.5 && e[1] >= -0.5 && e[0] <= w - 0.5 && e[1] <= h - 0.5)
-                .count();
+            let map_corners = map_corners_in_view(&map, &eye.truth, size).unwrap_or(0);
             Ok(Row {
-                map_corners,
                 id: i,
-                class: eye.truth.class,
-                answer,
+                answered: Answered { map_corners, answer, class: eye.truth.class },
                 inner_copy: best_copy(&grey, dims, inner).with_context(|| format!("eye-point {i}, inner box"))?,
                 outer_copy: best_copy(&grey, dims, outer).with_context(|| format!("eye-point {i}, outer box"))?,
             })
@@ -161,56 +144,28 @@ pub fn run(root: &Path, seed: u64, map_size: (u32, u32), n: u64, variation: Vari
     Ok(())
 }
 
-/// The report: answers by how well the map repeats the view, at each threshold.
+/// The report: answers by how well the map repeats the view, at each threshold, and by the map's
+/// corners in the view.
 fn table(seed: u64, n: u64, rows: &[Row]) -> String {
-    let answers = ["hit", "ambiguous", "not found", "false alarm"];
-    let line = |name: String, set: &[&Row]| {
-        let count = |a: &str| set.iter().filter(|r| r.answer == a).count();
-        let classes = [ContentClass::Logic, ContentClass::Routing, ContentClass::Pads, ContentClass::Marks]
-            .map(|c| set.iter().filter(|r| r.class == c).count().to_string())
-            .join(" / ");
-        format!(
-            "| {name} | {} | {} | {} | {} | {} | {classes} |\n",
-            set.len(),
-            rate(count(answers[0]), set.len()),
-            count(answers[1]),
-            count(answers[2]),
-            count(answers[3]),
-        )
-    };
+    let select = |keep: &dyn Fn(&Row) -> bool| rows.iter().filter(|r| keep(r)).map(|r| &r.answered).collect::<Vec<_>>();
     let mut s = format!(
         "`cargo xtask eval --self-similar {n} --seed {seed}`: the {} locatable eye-points among the first {n}, split by \
          the best zero-mean NCC of a translated copy, more than {HIT_PX} px away and within {SEARCH_PX} px, of the \
-         clean map's axis-aligned box inside the view's footprint (\"inner\") or holding it (\"outer\").\n\n\
-         | views | eye-points | hit | ambiguous | not found | false alarm | logic / routing / pads / marks |\n\
-         |---|---|---|---|---|---|---|\n",
-        rows.len()
+         clean map's axis-aligned box inside the view's footprint (\"inner\") or holding it (\"outer\").\n\n{}",
+        rows.len(),
+        answers_header("views")
     );
-    s.push_str(&line("all locatable".into(), &rows.iter().collect::<Vec<_>>()));
+    s.push_str(&answers_row("all locatable", &select(&|_| true)));
     for t in THRESHOLDS {
-        let repeated: Vec<&Row> = rows.iter().filter(|r| r.outer_copy >= t).collect();
-        s.push_str(&line(format!("repeated: outer copy ≥ {t}"), &repeated));
+        s.push_str(&answers_row(&format!("repeated: outer copy ≥ {t}"), &select(&|r| r.outer_copy >= t)));
     }
     for t in THRESHOLDS {
-        let unique: Vec<&Row> = rows.iter().filter(|r| r.inner_copy < t).collect();
-        s.push_str(&line(format!("unique: no inner copy ≥ {t}"), &unique));
+        s.push_str(&answers_row(&format!("unique: no inner copy ≥ {t}"), &select(&|r| r.inner_copy < t)));
     }
-    s.push_str(
-        "\nThe same eye-points by the map's corners inside the view's footprint (a pose needs 10 inliers to verify):\n\n\
-         | map corners in the view | eye-points | hit | ambiguous | not found | false alarm | logic / routing / pads / marks |\n\
-         |---|---|---|---|---|---|---|\n",
-    );
-    for w in CORNER_BINS.windows(2) {
-        let set: Vec<&Row> = rows.iter().filter(|r| (w[0]..w[1]).contains(&r.map_corners)).collect();
-        let name = if w[1] == usize::MAX { format!("{} or more", w[0]) } else { format!("{}–{}", w[0], w[1] - 1) };
-        s.push_str(&line(name, &set));
-    }
+    s.push_str("\nThe same eye-points by the map's corners inside the view's footprint (a pose needs 10 inliers to verify):\n\n");
+    s.push_str(&map_corners_table(&select(&|_| true)));
     s
 }
-
-/// Bounds of the table's bins of map corners per view.
-const CORNER_BINS: [usize; 7] = [0, 10, 20, 40, 80, 160, usize::MAX];
-
 #[cfg(test)]
 mod tests {
     use super::*;
