@@ -971,6 +971,11 @@ fn plot_by_bases(by: &[ByBases]) -> image::RgbImage {
 }
 
 /// The worst misses and every false alarm, each with its truth (green) and answer (red).
+/// `failures.png`: every false alarm, then the misses with the most eye corners, at most 32.
+/// Each thumbnail is captioned with its id, outcome and class; the answer (for a pose that did
+/// not verify, its inliers `n` and log10 expected false alarms `lfa`); and `f` the eye
+/// corners, `m` the map's corners in the view, `g` the gamma (`i` when inverted), `b` the blur σ
+/// and `o` the share obliterated.
 fn gallery(wafer: &Wafer, records: &[Record], k: usize) -> image::RgbImage {
     let mut picks: Vec<&Record> = records.iter().filter(|r| r.outcomes[k].0 == Outcome::FalseAlarm).collect();
     let mut misses: Vec<&Record> =
@@ -1002,6 +1007,12 @@ fn gallery(wafer: &Wafer, records: &[Record], k: usize) -> image::RgbImage {
         );
         let answer = match &r.trace.answers[k] {
             Localization::Found(f) => format!("at {:.0},{:.0} n{}", f.center[0], f.center[1], f.inliers),
+            Localization::NotFound(waferloc::NotFoundReason::NotVerified {
+                best_inliers,
+                best_false_alarm_log10,
+                ..
+            }) => format!("not verified n{best_inliers} lfa{best_false_alarm_log10:+.0}"),
+            Localization::NotFound(waferloc::NotFoundReason::EdgesDisagree { .. }) => "edges disagree".to_string(),
             Localization::NotFound(reason) => format!("{reason:?}").chars().take(24).collect(),
             Localization::Ambiguous { candidates } => format!("ambiguous x{}", candidates.len()),
         };
@@ -1011,8 +1022,9 @@ fn gallery(wafer: &Wafer, records: &[Record], k: usize) -> image::RgbImage {
             x as i64,
             y as i64 - 6,
             &format!(
-                "f{} g{:.1}{} b{:.1} o{:.0}%",
+                "f{} m{} g{:.1}{} b{:.1} o{:.0}%",
                 r.trace.eye_features,
+                r.map_corners.unwrap_or(0),
                 v.gamma,
                 if v.inverted { "i" } else { "" },
                 v.blur_sigma_px,
