@@ -9,11 +9,13 @@
 //! clean map around the true centre: the largest inside the view's footprint and the smallest
 //! holding it. It correlates each with the map around it (zero-mean NCC over every translation
 //! within [`SEARCH_PX`], by [`NgcMatcher`]) and keeps the best score of a local maximum more than
-//! [`HIT_PX`] away from the box's own place. When even the box *holding* the view has a
-//! translated copy that scores nearly 1, the view has one too: it is repeated, and the only right
+//! [`HIT_PX`] away from the box's own place. When even the box *holding* the view has an exact
+//! translated copy (a score of 1), the view has one too: it is repeated, and the only right
 //! answers are "ambiguous" or "not found". When the box *inside* the view has none, the view is
 //! unique under translation, and a perfect method finds it. The views between are undetermined.
-//! Copies farther than [`SEARCH_PX`], or turned by a quarter turn, are not looked for.
+//! Below 1 the scores are not monotone in the box: a large box can dilute the one feature that
+//! tells a copy apart. Copies farther than [`SEARCH_PX`], or turned by a quarter turn, are not
+//! looked for.
 //!
 //! It also counts the map's corners inside each view's footprint: a view that holds fewer than a
 //! pose's least inliers cannot be found from corners at all, however well they are detected.
