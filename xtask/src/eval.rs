@@ -1093,6 +1093,7 @@ pub fn diagnose(opts: &EvalOptions, n: u64) -> Result<()> {
                 candidates: 0,
                 true_votes: Vec::new(),
                 blur_sigma_px: eye.truth.variation.blur_sigma_px,
+                map_corners: map_corners_in_view(&map, &eye.truth, field).unwrap_or(0),
             };
             for &(e1, e2) in &bases {
                 let (p1, p2) = (to_map(&corners[e1]), to_map(&corners[e2]));
@@ -1147,11 +1148,16 @@ struct Diagnosis {
     true_votes: Vec<(u32, u32)>,
     /// The eye-point's blur, eye px (the largest single loss in the mix).
     blur_sigma_px: f64,
+    /// The map's corners in the view ([`map_corners_in_view`]).
+    map_corners: usize,
 }
 
 /// Eye-points blurred this much or more are reported apart (the diagnosis, the predicted
 /// precision), eye px.
 const BLURRED_PX: f64 = 1.0;
+/// The diagnosis splits views at these counts of map corners: sparse below, dense from the second.
+const SPARSE_VIEW: usize = 40;
+const DENSE_VIEW: usize = 160;
 
 fn diagnosis_report(rows: &[Diagnosis], cfg: &LocalizerConfig) -> String {
     let sum = |f: &dyn Fn(&Diagnosis) -> usize| rows.iter().map(f).sum::<usize>();
@@ -1198,7 +1204,14 @@ fn diagnosis_report(rows: &[Diagnosis], cfg: &LocalizerConfig) -> String {
         ));
     }
     let floor = 2 * cfg.verify.min_inliers;
-    let mut by: BTreeMap<&str, [usize; 3]> = BTreeMap::new();
+    // Sparse and dense views apart: they fail differently (BENCHMARKS, "Are the missed views
+    // repeated on the map, or nearly empty?").
+    let density = |d: &Diagnosis| match d.map_corners {
+        ..SPARSE_VIEW => 0,
+        SPARSE_VIEW..DENSE_VIEW => 1,
+        _ => 2,
+    };
+    let mut by: BTreeMap<&str, [usize; 6]> = BTreeMap::new();
     for d in rows {
         let link = match d.outcome {
             Outcome::Hit => "0. hit",
@@ -1213,12 +1226,14 @@ fn diagnosis_report(rows: &[Diagnosis], cfg: &LocalizerConfig) -> String {
         let e = by.entry(link).or_default();
         e[0] += 1;
         e[1 + blurred(d) as usize] += 1;
+        e[3 + density(d)] += 1;
     }
     s.push_str(&format!(
-        "Where the chain broke (a true pose verifying with ≥ {floor} inliers counts as verifying):\n\n| outcome | eye-points | blur σ < {BLURRED_PX} px | blur σ ≥ {BLURRED_PX} px |\n|---|---|---|---|\n"
+        "Where the chain broke (a true pose verifying with ≥ {floor} inliers counts as verifying), by blur and by the map's corners in the view:\n\n| outcome | eye-points | blur σ < {BLURRED_PX} px | blur σ ≥ {BLURRED_PX} px | map corners < {SPARSE_VIEW} | {SPARSE_VIEW}–{} | ≥ {DENSE_VIEW} |\n|---|---|---|---|---|---|---|\n",
+        DENSE_VIEW - 1
     ));
-    for (link, [n, sharp, blur]) in by {
-        s.push_str(&format!("| {link} | {n} | {sharp} | {blur} |\n"));
+    for (link, [n, sharp, blur, sparse, middle, dense]) in by {
+        s.push_str(&format!("| {link} | {n} | {sharp} | {blur} | {sparse} | {middle} | {dense} |\n"));
     }
     s
 }
