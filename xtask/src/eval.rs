@@ -1237,3 +1237,28 @@ fn diagnosis_report(rows: &[Diagnosis], cfg: &LocalizerConfig) -> String {
     }
     s
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The map's corners in a view, counted through the map's quadtree, are every map feature
+    /// that the truth puts inside the field, turned or not; none for a view off the map.
+    #[test]
+    fn map_corners_in_view_counts_every_feature_under_the_footprint() {
+        let wafer = Wafer::new(SynthConfig { map_size: (1024, 768), ..SynthConfig::default() });
+        let (map, _) = build_map(&wafer, &MapConfig::default()).expect("a map");
+        let size = (256, 256);
+        let mut truth = wafer.eye_point(0).truth;
+        for t in [[1.0, 0.0, 300.0, 200.0], [0.8, 0.6, 500.0, 150.0], [-0.9, 0.2, 700.0, 500.0]] {
+            truth.transform = Some(t);
+            let to_eye = waferloc::Similarity::from_array(t).inverse().expect("invertible");
+            let inside = |e: [f64; 2]| e[0] >= -0.5 && e[1] >= -0.5 && e[0] <= 255.5 && e[1] <= 255.5;
+            let expected = map.features().iter().filter(|c| inside(to_eye.apply([c.x as f64, c.y as f64]))).count();
+            assert!(expected > 20, "too few features under {t:?} for a test: {expected}");
+            assert_eq!(map_corners_in_view(&map, &truth, size), Some(expected), "{t:?}");
+        }
+        truth.transform = None;
+        assert_eq!(map_corners_in_view(&map, &truth, size), None);
+    }
+}
