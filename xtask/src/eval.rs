@@ -178,10 +178,16 @@ struct Record {
 /// `eye_size`: what a pose of it could at best have as inliers. `None` off the map.
 pub(crate) fn map_corners_in_view(map: &WaferMap, truth: &EyeTruth, eye_size: (u32, u32)) -> Option<usize> {
     let pose = waferloc::Similarity::from_array(truth.transform?);
+    inside_view(&map.points_near(&pose, eye_size).0, &pose, eye_size)
+}
+
+/// How many of `points` (map px; `WaferMap::points_near`'s, which keep a margin) `pose` puts
+/// inside a field of `eye_size`. `None` for a degenerate pose.
+fn inside_view(points: &[[f64; 2]], pose: &waferloc::Similarity, eye_size: (u32, u32)) -> Option<usize> {
     let to_eye = pose.inverse()?;
     let (w, h) = (eye_size.0 as f64, eye_size.1 as f64);
     let inside = |e: [f64; 2]| e[0] >= -0.5 && e[1] >= -0.5 && e[0] <= w - 0.5 && e[1] <= h - 0.5;
-    Some(map.points_near(&pose, eye_size).0.into_iter().filter(|&p| inside(to_eye.apply(p))).count())
+    Some(points.iter().filter(|&&p| inside(to_eye.apply(p))).count())
 }
 
 /// How an answer to a locatable eye-point is tallied: "hit", "false alarm", "ambiguous" or
@@ -196,7 +202,7 @@ pub(crate) fn answer_kind(outcome: Outcome, answer: &Localization) -> &'static s
 }
 
 /// Bounds of the bins of map corners per view.
-const CORNER_BINS: [usize; 7] = [0, 10, 20, 40, 80, 160, usize::MAX];
+const CORNER_BINS: [usize; 7] = [0, 10, 20, SPARSE_VIEW, 80, DENSE_VIEW, usize::MAX];
 
 /// A locatable eye-point's answer, for the tables that split answers by what the map offers.
 #[derive(Serialize)]
@@ -970,7 +976,6 @@ fn plot_by_bases(by: &[ByBases]) -> image::RgbImage {
     img
 }
 
-/// The worst misses and every false alarm, each with its truth (green) and answer (red).
 /// `failures.png`: every false alarm, then the misses with the most eye corners, at most 32.
 /// Each thumbnail is captioned with its id, outcome and class; the answer (for a pose that did
 /// not verify, its inliers `n` and log10 expected false alarms `lfa`); and `f` the eye
@@ -1093,7 +1098,7 @@ pub fn diagnose(opts: &EvalOptions, n: u64) -> Result<()> {
                 candidates: 0,
                 true_votes: Vec::new(),
                 blur_sigma_px: eye.truth.variation.blur_sigma_px,
-                map_corners: map_corners_in_view(&map, &eye.truth, field).unwrap_or(0),
+                map_corners: inside_view(&map_pts, &truth, field).unwrap_or(0),
             };
             for &(e1, e2) in &bases {
                 let (p1, p2) = (to_map(&corners[e1]), to_map(&corners[e2]));
@@ -1155,7 +1160,8 @@ struct Diagnosis {
 /// Eye-points blurred this much or more are reported apart (the diagnosis, the predicted
 /// precision), eye px.
 const BLURRED_PX: f64 = 1.0;
-/// The diagnosis splits views at these counts of map corners: sparse below, dense from the second.
+/// Views are split at these counts of map corners (the diagnosis, the bins of the report's
+/// table by corners): sparse below, dense from the second.
 const SPARSE_VIEW: usize = 40;
 const DENSE_VIEW: usize = 160;
 

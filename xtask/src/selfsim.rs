@@ -49,7 +49,7 @@ struct Row {
     id: u64,
     #[serde(flatten)]
     answered: Answered,
-    /// Best score of a copy of the box inside the view (0 when the box is flat).
+    /// Best score of a copy of the box inside the view (1 when the box is flat: [`best_copy`]).
     inner_copy: f32,
     /// Best score of a copy of the box holding the view.
     outer_copy: f32,
@@ -164,7 +164,10 @@ fn table(seed: u64, n: u64, rows: &[Row]) -> String {
     for t in THRESHOLDS {
         s.push_str(&answers_row(&format!("unique: no inner copy ≥ {t}"), &select(&|r| r.inner_copy < t)));
     }
-    s.push_str("\nThe same eye-points by the map's corners inside the view's footprint (a pose needs 10 inliers to verify):\n\n");
+    s.push_str(&format!(
+        "\nThe same eye-points by the map's corners inside the view's footprint (a pose needs {} inliers to verify):\n\n",
+        LocalizerConfig::default().verify.min_inliers
+    ));
     s.push_str(&map_corners_table(&select(&|_| true)));
     s
 }
