@@ -1078,6 +1078,7 @@ pub fn diagnose(opts: &EvalOptions, n: u64) -> Result<()> {
             let corners = localizer.eye_corners(sharpened.as_ref().unwrap_or(&img)).ok()?;
             let (map_pts, map_dirs) = map.points_near(&truth, field);
             let near_corner = |p: [f64; 2]| map_pts.iter().any(|&m| dist(p, m) <= 1.5);
+            let map_features = map.features_near(&truth, field);
             let to_map = |c: &waferloc::Corner| truth.apply([c.x as f64, c.y as f64]);
             let on_map = corners.iter().filter(|c| near_corner(to_map(c))).count();
             // The true pose, verified as if a basis had proposed it exactly.
@@ -1097,6 +1098,7 @@ pub fn diagnose(opts: &EvalOptions, n: u64) -> Result<()> {
                 voted: 0,
                 candidates: 0,
                 true_votes: Vec::new(),
+                unvoted: Vec::new(),
                 blur_sigma_px: eye.truth.variation.blur_sigma_px,
                 map_corners: inside_view(&map_pts, &truth, field).unwrap_or(0),
             };
@@ -1120,6 +1122,12 @@ pub fn diagnose(opts: &EvalOptions, n: u64) -> Result<()> {
                         candidate |= r < cfg.vote.max_candidates
                             && votes[r].votes >= cfg.vote.min_votes
                             && 2 * votes[r].votes >= votes[0].votes;
+                    }
+                }
+                if !voted {
+                    let nearest = |e: usize| nearest_feature(&map_features, to_map(&corners[e]), 1.5);
+                    if let (Some(m1), Some(m2)) = (nearest(e1), nearest(e2)) {
+                        d.unvoted.push(unvoted(index, &cfg.vote, (&corners[e1], &corners[e2]), (m1, m2)));
                     }
                 }
                 d.voted += voted as usize;
@@ -1151,10 +1159,83 @@ struct Diagnosis {
     candidates: usize,
     /// (votes of the true map basis, votes of the best), per order where it got any.
     true_votes: Vec<(u32, u32)>,
+    /// Why, for each true basis whose map basis got no vote.
+    unvoted: Vec<Unvoted>,
     /// The eye-point's blur, eye px (the largest single loss in the mix).
     blur_sigma_px: f64,
     /// The map's corners in the view ([`map_corners_in_view`]).
     map_corners: usize,
+}
+
+/// Why a true basis's map basis got no vote in the diagnosis: the index stores none, or stores
+/// it under other keys than the eye pair's, or under the same keys (then the eye's other
+/// corners, the voters, landed in none of its bins).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+enum Unvoted {
+    NotStored(waferloc_hash::Unstored),
+    /// The eye pair's orientation key differs from the map pair's by more than the vote's window.
+    OrientationKeyOff,
+    /// The eye pair's class ([`waferloc_hash::key::basis_class`]) is not the map pair's.
+    ClassDiffers,
+    /// Stored, and keyed as the eye pair is.
+    VotersMissed,
+}
+
+impl Unvoted {
+    fn label(self) -> &'static str {
+        use waferloc_hash::Unstored;
+        match self {
+            Unvoted::NotStored(Unstored::NotLCorner) => "not stored: a map corner is not an L-corner",
+            Unvoted::NotStored(Unstored::Length) => "not stored: the map pair's length",
+            Unvoted::NotStored(Unstored::OrientationKey) => "not stored: the map pair's orientation key",
+            Unvoted::OrientationKeyOff => "stored, but the eye's orientation key is off",
+            Unvoted::ClassDiffers => "stored, but the eye pair's class differs",
+            Unvoted::VotersMissed => "stored and keyed alike: no voter landed",
+        }
+    }
+}
+
+/// Why the map basis between `map` corners got no vote from the true eye basis between `eye`
+/// corners (`eye.0` on `map.0`): the first reason that holds, in [`Unvoted`]'s order.
+fn unvoted(
+    index: &waferloc_hash::HashIndex,
+    vote: &waferloc::VoteConfig,
+    eye: (&waferloc::Corner, &waferloc::Corner),
+    map: ((usize, &waferloc::Corner), (usize, &waferloc::Corner)),
+) -> Unvoted {
+    use waferloc_hash::key::{basis_class, orientation_key, wrap_quarter, BasisFrame};
+    let ((i1, m1), (i2, m2)) = map;
+    if let Err(why) = index.config().stored_basis(m1, m2) {
+        return Unvoted::NotStored(why);
+    }
+    // The index keys a basis from its lower-numbered feature; the eye pair in the same order.
+    let (m, e) = if i1 < i2 { ((m1, m2), eye) } else { ((m2, m1), (eye.1, eye.0)) };
+    let keys = |a: &waferloc::Corner, b: &waferloc::Corner| {
+        let f = BasisFrame::new([a.x as f64, a.y as f64], [b.x as f64, b.y as f64])?;
+        let phi = orientation_key(a.orientation as f64, b.orientation as f64, f.angle);
+        Some((phi, basis_class(a.bisector as f64, b.bisector as f64, f.angle, phi)))
+    };
+    // No frame: a pair of coincident corners, which no stored length admits.
+    let (Some((phi_m, class_m)), Some((phi_e, class_e))) = (keys(m.0, m.1), keys(e.0, e.1)) else {
+        return Unvoted::NotStored(waferloc_hash::Unstored::Length);
+    };
+    if wrap_quarter(phi_e - phi_m).abs() > vote.orientation_tolerance_deg.to_radians() {
+        Unvoted::OrientationKeyOff
+    } else if class_e != class_m {
+        Unvoted::ClassDiffers
+    } else {
+        Unvoted::VotersMissed
+    }
+}
+
+/// The feature of `features` nearest `p` within `reach` px.
+fn nearest_feature<'a>(
+    features: &[(usize, &'a waferloc::Corner)],
+    p: [f64; 2],
+    reach: f64,
+) -> Option<(usize, &'a waferloc::Corner)> {
+    let d = |c: &waferloc::Corner| dist(p, [c.x as f64, c.y as f64]);
+    features.iter().filter(|(_, c)| d(c) <= reach).min_by(|a, b| d(a.1).total_cmp(&d(b.1))).copied()
 }
 
 /// Eye-points blurred this much or more are reported apart (the diagnosis, the predicted
@@ -1187,6 +1268,29 @@ fn diagnosis_report(rows: &[Diagnosis], cfg: &LocalizerConfig) -> String {
             "Votes of the true map basis where it got any: median {mine} (best basis of the same vote: median {}).\n\n",
             best[best.len() / 2]
         ));
+    }
+    let mut why: BTreeMap<Unvoted, usize> = BTreeMap::new();
+    for u in rows.iter().flat_map(|d| &d.unvoted) {
+        *why.entry(*u).or_default() += 1;
+    }
+    if !why.is_empty() {
+        let all: usize = why.values().sum();
+        s.push_str(&format!(
+            "True bases whose map basis got no vote, by why ({all}; the map corners are the nearest within 1.5 px):
+
+| why | bases | share |
+|---|---|---|
+"
+        ));
+        for (u, k) in &why {
+            s.push_str(&format!(
+                "| {} | {k} | {:.1} % |
+",
+                u.label(),
+                pct(*k, all)
+            ));
+        }
+        s.push('\n');
     }
     let mut per_eye = vec![0usize; cfg.max_bases + 1];
     for d in rows {

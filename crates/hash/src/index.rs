@@ -17,6 +17,18 @@ use crate::HashError;
 /// axis to the basis, which corner classes count from, is ill-defined.
 const FAR_FROM_AXES: f64 = 40.0 * std::f64::consts::PI / 180.0;
 
+/// Why the index stores no basis between two corners ([`IndexConfig::stored_basis`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Unstored {
+    /// A corner is not an L-corner ([`IndexConfig::basis_corner`]).
+    NotLCorner,
+    /// The corners lie closer than `basis_min_px` or farther than `basis_max_px`.
+    Length,
+    /// The pair's orientation key is axis-aligned or near diagonal
+    /// ([`IndexConfig::stores_orientation_key`]).
+    OrientationKey,
+}
+
 /// Index parameters. Lengths in map px unless named otherwise.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct IndexConfig {
@@ -83,6 +95,45 @@ impl IndexConfig {
     pub fn basis_corner(&self, corner: &Corner, margin_deg: f64) -> bool {
         let tolerance = self.basis_diagonal_tolerance_deg;
         tolerance >= 45.0 || corner.diagonal_deviation() < (tolerance - margin_deg).max(0.0).to_radians() as f32
+    }
+
+    /// Whether an orientation key `phi` (radians in `[-π/4, π/4)`, as [`orientation_key`] gives
+    /// it) is one the index stores bases of, `margin` radians inside the limits: neither
+    /// axis-aligned (`axis_exclusion_deg`) nor within 5° of diagonal.
+    pub fn stores_orientation_key(&self, phi: f64, margin: f64) -> bool {
+        let phi = phi.abs();
+        phi >= self.axis_exclusion_deg.to_radians() + margin && phi <= FAR_FROM_AXES - margin
+    }
+
+    /// Whether the index stores a basis between corners `a` and `b` (in either order), and if
+    /// not, the first condition the pair fails: the same tests [`HashIndex::build`] makes.
+    ///
+    /// ```
+    /// use waferloc_hash::{IndexConfig, Unstored};
+    /// use waferloc_features::Corner;
+    /// let l = |x: f32, y: f32| Corner { x, y, strength: 1.0, orientation: 0.0, bisector: 0.785 };
+    /// let c = IndexConfig::default();
+    /// // 60 px apart along a line turned 20° from the layout's axes: stored.
+    /// let (dx, dy) = (60.0 * 20f32.to_radians().cos(), 60.0 * 20f32.to_radians().sin());
+    /// assert_eq!(c.stored_basis(&l(0.0, 0.0), &l(dx, dy)), Ok(()));
+    /// assert_eq!(c.stored_basis(&l(0.0, 0.0), &l(dx / 2.0, dy / 2.0)), Err(Unstored::Length));
+    /// assert_eq!(c.stored_basis(&l(0.0, 0.0), &l(60.0, 0.0)), Err(Unstored::OrientationKey));
+    /// let line_end = Corner { bisector: 0.0, ..l(dx, dy) };
+    /// assert_eq!(c.stored_basis(&l(0.0, 0.0), &line_end), Err(Unstored::NotLCorner));
+    /// ```
+    pub fn stored_basis(&self, a: &Corner, b: &Corner) -> Result<(), Unstored> {
+        if !(self.basis_corner(a, 0.0) && self.basis_corner(b, 0.0)) {
+            return Err(Unstored::NotLCorner);
+        }
+        let d2 = ((b.x - a.x) as f64).powi(2) + ((b.y - a.y) as f64).powi(2);
+        if d2 < self.basis_min_px.powi(2) || d2 > self.basis_max_px.powi(2) {
+            return Err(Unstored::Length);
+        }
+        let frame = BasisFrame::new([a.x as f64, a.y as f64], [b.x as f64, b.y as f64]).ok_or(Unstored::Length)?;
+        if !self.stores_orientation_key(orientation_key(a.orientation as f64, b.orientation as f64, frame.angle), 0.0) {
+            return Err(Unstored::OrientationKey);
+        }
+        Ok(())
     }
 
     /// Checks ranges; errors name the field.
@@ -409,8 +460,6 @@ impl HashIndex {
         let orientations: Vec<f32> = features.iter().map(|c| c.orientation).collect();
         let bisectors: Vec<f32> = features.iter().map(|c| c.bisector).collect();
         let buckets = Buckets::new(&points, config.basis_max_px);
-        let (lo2, hi2) = (config.basis_min_px.powi(2), config.basis_max_px.powi(2));
-        let excl = config.axis_exclusion_deg.to_radians();
         // The bases, numbered by class and then in Z order of their midpoints.
         let in_bases: Vec<bool> = features.iter().map(|c| config.basis_corner(c, 0.0)).collect();
         let mut bases: Vec<(usize, u32, Basis)> = Vec::new();
@@ -419,19 +468,15 @@ impl HashIndex {
                 continue;
             }
             buckets.near(p64(*p), config.basis_max_px, |j| {
-                if j as usize <= i || !in_bases[j as usize] {
+                if j as usize <= i
+                    || !in_bases[j as usize]
+                    || config.stored_basis(&features[i], &features[j as usize]).is_err()
+                {
                     return;
                 }
                 let q = points[j as usize];
-                let d2 = ((q[0] - p[0]) as f64).powi(2) + ((q[1] - p[1]) as f64).powi(2);
-                if d2 < lo2 || d2 > hi2 {
-                    return;
-                }
                 let Some(f) = BasisFrame::new(p64(*p), p64(q)) else { return };
                 let phi = orientation_key(orientations[i] as f64, orientations[j as usize] as f64, f.angle);
-                if phi.abs() < excl || phi.abs() > FAR_FROM_AXES {
-                    return;
-                }
                 let class = basis_class(bisectors[i] as f64, bisectors[j as usize] as f64, f.angle, phi);
                 bases.push((class, grid.key(f.midpoint()), Basis { p1: i as u32, p2: j }));
             });
@@ -736,9 +781,7 @@ impl HashIndex {
         let (Some(c1), Some(c2)) = (eye.get(e1), eye.get(e2)) else { return false };
         let Some(frame) = BasisFrame::new([c1.x as f64, c1.y as f64], [c2.x as f64, c2.y as f64]) else { return false };
         let phi = orientation_key(c1.orientation as f64, c2.orientation as f64, frame.angle);
-        let margin = cfg.orientation_tolerance_deg.to_radians();
-        let phi = wrap_quarter(phi).abs();
-        phi >= self.config.axis_exclusion_deg.to_radians() + margin && phi <= FAR_FROM_AXES - margin
+        self.config.stores_orientation_key(wrap_quarter(phi), cfg.orientation_tolerance_deg.to_radians())
     }
 
     /// The feature orientations, radians mod 90°.
@@ -1140,6 +1183,50 @@ mod tests {
             // And no point far away (negative coordinates clamp to the first row and column).
             let c0 = [c[0].max(0.0), c[1].max(0.0)];
             assert!(got.iter().all(|&n| (pts[n as usize][0] as f64 - c0[0]).abs() <= 50.0 + 80.0));
+        }
+    }
+
+    /// The index stores a basis for exactly the pairs `stored_basis` admits, once each, and
+    /// `stored_basis` names why the others are left out: corners at odd angles, pairs too close
+    /// or too far, and pairs along the layout's axes all occur among these corners.
+    #[test]
+    fn the_index_stores_exactly_the_bases_stored_basis_admits() {
+        let mut corners = l_corners(0.3, 400, 77);
+        let mut next = crate::unit_sequence(78);
+        for c in corners.iter_mut().step_by(3) {
+            c.bisector += (next() - 0.5) * 1.2;
+        }
+        // Twenty pairs 55 px apart along the layout's axis (orientation key 0), copies of L-corners.
+        let (cos, sin) = (0.3f32.cos(), 0.3f32.sin());
+        for k in 1..=20 {
+            let (x, y) = (300.0, 20.0 * k as f32);
+            corners.push(Corner { x, y, ..corners[3 * k + 1] });
+            corners.push(Corner { x: x + 55.0 * cos, y: y + 55.0 * sin, ..corners[3 * k + 1] });
+        }
+        let config = IndexConfig::default();
+        let index = HashIndex::build(&corners, 600.0, 600.0, config.clone()).unwrap();
+        let mut stored: Vec<(u32, u32)> = index.bases.iter().map(|b| (b.p1, b.p2)).collect();
+        stored.sort_unstable();
+        let mut admitted = Vec::new();
+        let mut why = std::collections::BTreeMap::new();
+        for i in 0..corners.len() {
+            for j in i + 1..corners.len() {
+                match config.stored_basis(&corners[i], &corners[j]) {
+                    Ok(()) => admitted.push((i as u32, j as u32)),
+                    Err(e)
+                        if ((corners[j].x - corners[i].x).hypot(corners[j].y - corners[i].y) as f64)
+                            < config.basis_max_px * 1.5 =>
+                    {
+                        *why.entry(e).or_insert(0) += 1
+                    }
+                    Err(_) => {}
+                }
+            }
+        }
+        assert!(admitted.len() > 100, "{} bases", admitted.len());
+        assert_eq!(stored, admitted);
+        for e in [Unstored::NotLCorner, Unstored::Length, Unstored::OrientationKey] {
+            assert!(why.get(&e).copied().unwrap_or(0) > 0, "no pair left out for {e:?}: {why:?}");
         }
     }
 }

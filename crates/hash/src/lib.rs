@@ -41,7 +41,7 @@ pub(crate) fn unit_sequence(mut state: u64) -> impl FnMut() -> f32 {
     }
 }
 
-pub use index::{Basis, HashIndex, IndexConfig, MemoryAccount, SharedCodes, Vote, VoteConfig, VoteStats};
+pub use index::{Basis, HashIndex, IndexConfig, MemoryAccount, SharedCodes, Unstored, Vote, VoteConfig, VoteStats};
 pub use key::Binning;
 pub use select::select_bases;
 

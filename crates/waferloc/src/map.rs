@@ -264,6 +264,12 @@ impl WaferMap {
         (points, dirs)
     }
 
+    /// The map features under the footprint of a `field` placed by `eye_to_map` (the region
+    /// [`WaferMap::points_near`] reads), each with its index in [`WaferMap::features`].
+    pub fn features_near(&self, eye_to_map: &Similarity, field: (u32, u32)) -> Vec<(usize, &Corner)> {
+        self.tree.query(&footprint(eye_to_map, field)).map(|&(_, i)| (i as usize, &self.features[i as usize])).collect()
+    }
+
     /// Map feature positions under the footprint of a `field` placed by `eye_to_map`, grown by
     /// `margin` map px on every side.
     pub(crate) fn points_around(&self, eye_to_map: &Similarity, field: (u32, u32), margin: f64) -> Vec<[f64; 2]> {
