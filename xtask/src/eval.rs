@@ -1203,22 +1203,17 @@ fn unvoted(
     eye: (&waferloc::Corner, &waferloc::Corner),
     map: ((usize, &waferloc::Corner), (usize, &waferloc::Corner)),
 ) -> Unvoted {
-    use waferloc_hash::key::{basis_class, orientation_key, wrap_quarter, BasisFrame};
+    use waferloc_hash::key::{wrap_quarter, BasisKeys};
     let ((i1, m1), (i2, m2)) = map;
-    if let Err(why) = index.config().stored_basis(m1, m2) {
-        return Unvoted::NotStored(why);
-    }
     // The index keys a basis from its lower-numbered feature; the eye pair in the same order.
     let (m, e) = if i1 < i2 { ((m1, m2), eye) } else { ((m2, m1), (eye.1, eye.0)) };
-    let keys = |a: &waferloc::Corner, b: &waferloc::Corner| {
-        let f = BasisFrame::new([a.x as f64, a.y as f64], [b.x as f64, b.y as f64])?;
-        let phi = orientation_key(a.orientation as f64, b.orientation as f64, f.angle);
-        Some((phi, basis_class(a.bisector as f64, b.bisector as f64, f.angle, phi)))
+    let stored = match index.config().stored_keys(m.0, m.1) {
+        Ok(keys) => keys,
+        Err(why) => return Unvoted::NotStored(why),
     };
     // No frame: a pair of coincident corners, which no stored length admits.
-    let (Some((phi_m, class_m)), Some((phi_e, class_e))) = (keys(m.0, m.1), keys(e.0, e.1)) else {
-        return Unvoted::NotStored(waferloc_hash::Unstored::Length);
-    };
+    let Some(seen) = BasisKeys::of(e.0, e.1) else { return Unvoted::NotStored(waferloc_hash::Unstored::Length) };
+    let (phi_m, class_m, phi_e, class_e) = (stored.phi, stored.class, seen.phi, seen.class);
     if wrap_quarter(phi_e - phi_m).abs() > vote.orientation_tolerance_deg.to_radians() {
         Unvoted::OrientationKeyOff
     } else if class_e != class_m {

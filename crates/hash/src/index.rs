@@ -7,8 +7,8 @@ use waferloc_features::Corner;
 use waferloc_quadtree::{Region, ZGrid};
 
 use crate::key::{
-    basis_class, corner_class, orientation_key, voting_sigma, wrap_quarter, BasisFrame, Binning, KeySpace,
-    BASIS_CLASSES, CORNER_CLASSES,
+    corner_class, orientation_key, voting_sigma, wrap_quarter, BasisFrame, BasisKeys, Binning, KeySpace, BASIS_CLASSES,
+    CORNER_CLASSES,
 };
 use crate::packed::{BinsView, PackedBins, PlainBins};
 use crate::HashError;
@@ -122,6 +122,12 @@ impl IndexConfig {
     /// assert_eq!(c.stored_basis(&l(0.0, 0.0), &line_end), Err(Unstored::NotLCorner));
     /// ```
     pub fn stored_basis(&self, a: &Corner, b: &Corner) -> Result<(), Unstored> {
+        self.stored_keys(a, b).map(|_| ())
+    }
+
+    /// As [`IndexConfig::stored_basis`], with the keys of the basis from `a` to `b` when it is
+    /// stored.
+    pub fn stored_keys(&self, a: &Corner, b: &Corner) -> Result<BasisKeys, Unstored> {
         if !(self.basis_corner(a, 0.0) && self.basis_corner(b, 0.0)) {
             return Err(Unstored::NotLCorner);
         }
@@ -129,11 +135,11 @@ impl IndexConfig {
         if d2 < self.basis_min_px.powi(2) || d2 > self.basis_max_px.powi(2) {
             return Err(Unstored::Length);
         }
-        let frame = BasisFrame::new([a.x as f64, a.y as f64], [b.x as f64, b.y as f64]).ok_or(Unstored::Length)?;
-        if !self.stores_orientation_key(orientation_key(a.orientation as f64, b.orientation as f64, frame.angle), 0.0) {
+        let keys = BasisKeys::of(a, b).ok_or(Unstored::Length)?;
+        if !self.stores_orientation_key(keys.phi, 0.0) {
             return Err(Unstored::OrientationKey);
         }
-        Ok(())
+        Ok(keys)
     }
 
     /// Checks ranges; errors name the field.
@@ -468,17 +474,11 @@ impl HashIndex {
                 continue;
             }
             buckets.near(p64(*p), config.basis_max_px, |j| {
-                if j as usize <= i
-                    || !in_bases[j as usize]
-                    || config.stored_basis(&features[i], &features[j as usize]).is_err()
-                {
+                if j as usize <= i || !in_bases[j as usize] {
                     return;
                 }
-                let q = points[j as usize];
-                let Some(f) = BasisFrame::new(p64(*p), p64(q)) else { return };
-                let phi = orientation_key(orientations[i] as f64, orientations[j as usize] as f64, f.angle);
-                let class = basis_class(bisectors[i] as f64, bisectors[j as usize] as f64, f.angle, phi);
-                bases.push((class, grid.key(f.midpoint()), Basis { p1: i as u32, p2: j }));
+                let Ok(k) = config.stored_keys(&features[i], &features[j as usize]) else { return };
+                bases.push((k.class, grid.key(k.frame.midpoint()), Basis { p1: i as u32, p2: j }));
             });
         }
         bases.sort_unstable_by_key(|b| (b.0, b.1, b.2.p1, b.2.p2));
@@ -707,14 +707,11 @@ impl HashIndex {
         out: &mut Vec<Vote>,
     ) {
         let (Some(c1), Some(c2)) = (eye.get(e1), eye.get(e2)) else { return };
-        let (p1, p2) = ([c1.x as f64, c1.y as f64], [c2.x as f64, c2.y as f64]);
-        let Some(frame) = BasisFrame::new(p1, p2) else { return };
-        let phi = orientation_key(c1.orientation as f64, c2.orientation as f64, frame.angle);
+        let Some(BasisKeys { frame, phi, class }) = BasisKeys::of(c1, c2) else { return };
         let dphi = cfg.orientation_tolerance_deg.to_radians();
         let reach = self.config.neighbourhood * frame.length;
         let mid = frame.midpoint();
         // Only the bases of this basis's class can be its counterpart: in each bin, their run.
-        let class = basis_class(c1.bisector as f64, c2.bisector as f64, frame.angle, phi);
         let Some(ids) = self.class_starts.get(class..=class + 1).map(|w| w[0]..w[1]) else { return };
         let whole_class = [ids.clone()];
         let within_filter: Vec<std::ops::Range<u32>>;
@@ -779,9 +776,8 @@ impl HashIndex {
     /// basis is stored (with a margin for the tolerance).
     pub fn eye_basis_usable(&self, eye: &[Corner], (e1, e2): (usize, usize), cfg: &VoteConfig) -> bool {
         let (Some(c1), Some(c2)) = (eye.get(e1), eye.get(e2)) else { return false };
-        let Some(frame) = BasisFrame::new([c1.x as f64, c1.y as f64], [c2.x as f64, c2.y as f64]) else { return false };
-        let phi = orientation_key(c1.orientation as f64, c2.orientation as f64, frame.angle);
-        self.config.stores_orientation_key(wrap_quarter(phi), cfg.orientation_tolerance_deg.to_radians())
+        let Some(keys) = BasisKeys::of(c1, c2) else { return false };
+        self.config.stores_orientation_key(wrap_quarter(keys.phi), cfg.orientation_tolerance_deg.to_radians())
     }
 
     /// The feature orientations, radians mod 90°.

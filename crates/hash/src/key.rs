@@ -13,6 +13,7 @@
 //! size then hold equal voting regions.
 
 use serde::{Deserialize, Serialize};
+use waferloc_features::Corner;
 
 /// `e²` of the error model: the variance floor at the basis midpoint, in basis units.
 pub const E2: f64 = 0.75;
@@ -60,6 +61,29 @@ impl BasisFrame {
     pub fn midpoint(&self) -> [f64; 2] {
         let l2 = self.length * self.length;
         [self.origin[0] + self.rot[0] * l2 / 2.0, self.origin[1] + self.rot[1] * l2 / 2.0]
+    }
+}
+
+/// What a basis from corner `a` to corner `b` is keyed by: its frame, its orientation key
+/// ([`orientation_key`]) and its class ([`basis_class`]). The index stores and the vote looks up
+/// bases by these, so both compute them here.
+#[derive(Clone, Copy, Debug)]
+pub struct BasisKeys {
+    /// The frame of `(a, b)`.
+    pub frame: BasisFrame,
+    /// The orientation key φ, radians in `[-π/4, π/4)`.
+    pub phi: f64,
+    /// The class of the basis.
+    pub class: usize,
+}
+
+impl BasisKeys {
+    /// The keys of the basis from `a` to `b`; `None` when the corners coincide.
+    pub fn of(a: &Corner, b: &Corner) -> Option<Self> {
+        let frame = BasisFrame::new([a.x as f64, a.y as f64], [b.x as f64, b.y as f64])?;
+        let phi = orientation_key(a.orientation as f64, b.orientation as f64, frame.angle);
+        let class = basis_class(a.bisector as f64, b.bisector as f64, frame.angle, phi);
+        Some(Self { frame, phi, class })
     }
 }
 
