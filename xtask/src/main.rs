@@ -198,9 +198,9 @@ fn parse_size(s: &str) -> Result<(u32, u32), String> {
 }
 
 /// The `--quick` gate's hit-rate floor: a little below the measured figure (docs/BENCHMARKS.md).
-const GATE_MIN_HIT: f64 = 0.685;
+const GATE_MIN_HIT: f64 = 0.69;
 /// The `--quick` gate's miss-rate ceiling.
-const GATE_MAX_MISS: f64 = 0.315;
+const GATE_MAX_MISS: f64 = 0.31;
 /// The same for `--quick --variation none`: the easiest views, where look-alikes match
 /// exactly and a false alarm is confident; none is allowed.
 const CLEAN_GATE_MIN_HIT: f64 = 0.88;

@@ -47,9 +47,10 @@ const REFINE_MAX_TURN: f64 = 0.17;
 const REFINE_MIN_EDGES: usize = 24;
 /// One corner match counts as this many edge distances, per coordinate.
 pub(crate) const REFINE_ANCHOR_WEIGHT: f64 = 0.2;
-/// … and this many in the second try, when the first disagrees with the corners
-/// (`LocalizerConfig::edge_disagreement_ratio`). On the quick gate 1 and 3 keep 5 and 7 of the
-/// 10 poses refused (position p95 0.215 and 0.222 px).
+/// … and this many in the second try, when the first moves the corner matches more than 1.3
+/// times as far as their own fit (`localize::EDGE_AGREEMENT_RATIO`). When that check refused
+/// such poses (before 2026-12-21), 1 and 3 here kept 5 and 7 of the quick gate's 10 (position
+/// p95 0.215 and 0.222 px).
 pub(crate) const FIRM_ANCHOR_WEIGHT: f64 = 1.0;
 
 /// A pose refined on the edges ([`EyeEdges::refine`]).

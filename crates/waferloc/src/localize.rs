@@ -131,12 +131,14 @@ pub struct LocalizerConfig {
     /// pixels. Default true.
     #[serde(default = "default_edge_refinement")]
     pub edge_refinement: bool,
-    /// A pose whose refinement on the edges moves its corner matches this many times farther
-    /// (RMS) than the corners' own fit, even when refined again with the corners held five
-    /// times as firmly, is no answer: corners and edges disagree, as where a
-    /// periodic structure or a changed layer misleads one of them (`docs/BENCHMARKS.md`, "Poses
-    /// refined on the edges"). Moves under 0.05 px RMS never disagree: a noiseless view's
-    /// corners fit to far less than that. Default 1.3.
+    /// A pose whose refinement on the edges moves its corner matches more than this many times
+    /// as far (RMS) as the corners' own fit, even when refined again with the corners held five
+    /// times as firmly, is no answer: corners and edges disagree, as where a periodic structure
+    /// or a changed layer misleads one of them. Nearer, the refined pose is the answer. Moves
+    /// under 0.05 px RMS never disagree: a noiseless view's corners fit to far less than that.
+    /// Default 4: at 1.3 (before 2026-12-21) the check refused 0.3–0.7 % of the locatable views
+    /// on each seed, nearly all of them at the truth, and no false alarm came back without it
+    /// (`docs/BENCHMARKS.md`, "Poses refined on the edges", "Edges that disagree a little").
     #[serde(default = "default_edge_disagreement_ratio")]
     pub edge_disagreement_ratio: f64,
 }
@@ -154,7 +156,7 @@ fn default_early_stop_explained() -> f64 {
 }
 
 fn default_edge_disagreement_ratio() -> f64 {
-    1.3
+    4.0
 }
 
 fn default_edge_refinement() -> bool {
@@ -1204,28 +1206,30 @@ impl<'m> Localizer<'m> {
         }
         let best = &mut scored[0];
         let corner_rms_px = rms_to(&best.matches, &best.hypothesis.transform);
-        // Below `AGREEMENT_FLOOR_PX` no two fits disagree: a noiseless view fits its corners to
-        // a hundred-thousandth of a px, and any refinement moves them more times that.
-        let agrees = |r: &Similarity| {
-            rms_to(&best.matches, r) <= (cfg.edge_disagreement_ratio * corner_rms_px).max(AGREEMENT_FLOOR_PX)
-        };
+        // Whether a refinement moves the corner matches at most `ratio` times as far as their own
+        // fit. Below `AGREEMENT_FLOOR_PX` no two fits disagree: a noiseless view fits its corners
+        // to a hundred-thousandth of a px, and any refinement moves them more times that.
+        let within =
+            |r: &Similarity, ratio: f64| rms_to(&best.matches, r) <= (ratio * corner_rms_px).max(AGREEMENT_FLOOR_PX);
         let refined = *best.refined.get_or_insert_with(|| {
             let (raster, e) = edges.filter(|_| cfg.edge_refinement)?;
             let t = &best.hypothesis.transform;
             let first = e.refine(raster, t, &best.matches, REFINE_ANCHOR_WEIGHT)?.transform;
-            if agrees(&first) {
+            if within(&first, EDGE_AGREEMENT_RATIO) {
                 return Some(first);
             }
             // Edges pulled away from the corners (a blurred view's corners are biased, an array's
             // edges lie everywhere): held more firmly by the corners, the refinement may agree.
             match e.refine(raster, t, &best.matches, FIRM_ANCHOR_WEIGHT) {
-                Some(r) if agrees(&r.transform) => Some(r.transform),
+                Some(r) if within(&r.transform, EDGE_AGREEMENT_RATIO) => Some(r.transform),
                 _ => Some(first),
             }
         });
-        // Corners and edges that disagree on the pose: one of them is biased or misled (a
-        // periodic structure, a changed layer), and neither is to be trusted.
-        if let Some(r) = refined.filter(|r| !agrees(r)) {
+        // Corners and edges far apart on the pose: one of them is biased or misled (a periodic
+        // structure, a changed layer), and neither is to be trusted. Nearer, the edges' pose is
+        // the answer: a blurred or faint view's corners are biased along their bisectors, and
+        // its edges are not.
+        if let Some(r) = refined.filter(|r| !within(r, cfg.edge_disagreement_ratio)) {
             return Localization::NotFound(NotFoundReason::EdgesDisagree {
                 corner_rms_px,
                 refined_rms_px: rms_to(&best.matches, &r),
@@ -1298,6 +1302,12 @@ const LATTICE_SCREEN: f64 = 0.4;
 /// Corner matches moved less than this (RMS, map px) by the edge refinement agree with it,
 /// whatever the corners' own fit.
 const AGREEMENT_FLOOR_PX: f64 = 0.05;
+
+/// The edge refinement agrees with the corners when it moves their matches at most this many
+/// times as far (RMS) as their own fit. One that does not is tried again with the corners held
+/// firmly ([`FIRM_ANCHOR_WEIGHT`]), and kept if that one agrees; else the first stands, and is
+/// the answer unless it moves them [`LocalizerConfig::edge_disagreement_ratio`] times as far.
+const EDGE_AGREEMENT_RATIO: f64 = 1.3;
 
 /// Ruling out a rival pose: an eye feature counts as explained by a pose when a map point under
 /// it lies within this many inlier tolerances (generous to the rival) …
