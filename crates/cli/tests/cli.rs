@@ -111,9 +111,10 @@ fn build_info_and_locate_a_batch_in_both_formats_with_priors() {
     let truth: Vec<Option<[f64; 2]>> = eyes.iter().map(|e| e.1).collect();
     // Every answer found is right (`check_answers`), and most of the seven on-map eye-points are
     // found. (000000's refinement on the edges moves its corner matches 1.5 times as far as their
-    // own fit: refused while corners and edges were taken to disagree beyond 1.3 times, answered
-    // with the refined pose, within 0.01 px of the truth, since that limit is 4.)
-    assert!(check_answers(&answers, &truth, [0.0, 0.0]) >= 4, "{lines:?}");
+    // own fit: refused while corners and edges were taken to disagree beyond 1.3 times, it is
+    // answered with the refined pose, within 0.01 px of the truth, since that limit is 4.)
+    assert!(check_answers(&answers, &truth, [0.0, 0.0]) >= 5, "{lines:?}");
+    assert_eq!(answers[0]["status"], "found", "{lines:?}");
 
     // A prior that holds the truth keeps the answer; one that excludes it finds nothing.
     let (eye, centre) = (&eyes[1].0, eyes[1].1.unwrap());
