@@ -1213,10 +1213,9 @@ fn unvoted(
     };
     // No frame: a pair of coincident corners, which no stored length admits.
     let Some(seen) = BasisKeys::of(e.0, e.1) else { return Unvoted::NotStored(waferloc_hash::Unstored::Length) };
-    let (phi_m, class_m, phi_e, class_e) = (stored.phi, stored.class, seen.phi, seen.class);
-    if wrap_quarter(phi_e - phi_m).abs() > vote.orientation_tolerance_deg.to_radians() {
+    if wrap_quarter(seen.phi - stored.phi).abs() > vote.orientation_tolerance_deg.to_radians() {
         Unvoted::OrientationKeyOff
-    } else if class_e != class_m {
+    } else if seen.class != stored.class {
         Unvoted::ClassDiffers
     } else {
         Unvoted::VotersMissed

@@ -776,8 +776,8 @@ impl HashIndex {
     /// basis is stored (with a margin for the tolerance).
     pub fn eye_basis_usable(&self, eye: &[Corner], (e1, e2): (usize, usize), cfg: &VoteConfig) -> bool {
         let (Some(c1), Some(c2)) = (eye.get(e1), eye.get(e2)) else { return false };
-        let Some(keys) = BasisKeys::of(c1, c2) else { return false };
-        self.config.stores_orientation_key(wrap_quarter(keys.phi), cfg.orientation_tolerance_deg.to_radians())
+        let Some((_, phi)) = BasisKeys::oriented(c1, c2) else { return false };
+        self.config.stores_orientation_key(wrap_quarter(phi), cfg.orientation_tolerance_deg.to_radians())
     }
 
     /// The feature orientations, radians mod 90°.

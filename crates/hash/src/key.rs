@@ -80,10 +80,17 @@ pub struct BasisKeys {
 impl BasisKeys {
     /// The keys of the basis from `a` to `b`; `None` when the corners coincide.
     pub fn of(a: &Corner, b: &Corner) -> Option<Self> {
-        let frame = BasisFrame::new([a.x as f64, a.y as f64], [b.x as f64, b.y as f64])?;
-        let phi = orientation_key(a.orientation as f64, b.orientation as f64, frame.angle);
+        let (frame, phi) = Self::oriented(a, b)?;
         let class = basis_class(a.bisector as f64, b.bisector as f64, frame.angle, phi);
         Some(Self { frame, phi, class })
+    }
+
+    /// The frame and orientation key alone, for what depends on no class (whether the index
+    /// stores bases of that key); `None` when the corners coincide.
+    pub fn oriented(a: &Corner, b: &Corner) -> Option<(BasisFrame, f64)> {
+        let frame = BasisFrame::new([a.x as f64, a.y as f64], [b.x as f64, b.y as f64])?;
+        let phi = orientation_key(a.orientation as f64, b.orientation as f64, frame.angle);
+        Some((frame, phi))
     }
 }
 
