@@ -3,7 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::image::{box_mean, flat_level, gaussian_kernel, separable_blur, GrayImage};
+use crate::image::{box_mean, box_means_at, flat_level, gaussian_kernel, separable_blur, GrayImage};
 use crate::plane::Plane;
 use crate::FeatureError;
 
@@ -141,9 +141,9 @@ struct Fields {
     gx: Plane,
     gy: Plane,
     response: Plane,
-    /// Box means of |g|²·(cos 4φ, sin 4φ): the local grid orientation.
-    orient_c: Plane,
-    orient_s: Plane,
+    /// |g|²·(cos 4φ, sin 4φ): whose box means at a corner give the local grid orientation.
+    c4: Plane,
+    s4: Plane,
 }
 
 fn fields(img: &GrayImage, cfg: &DetectorConfig) -> Fields {
@@ -193,9 +193,7 @@ fn fields(img: &GrayImage, cfg: &DetectorConfig) -> Fields {
         let n = (x * x + y * y).max(1e-20);
         (*c, *s) = ((re2 * re2 - im2 * im2) / n, 2.0 * re2 * im2 / n);
     }
-    let r = cfg.orientation_radius_px as usize;
-    let (orient_c, orient_s) = (box_mean(&c4, w, h, r), box_mean(&s4, w, h, r));
-    Fields { w, h, gx, gy, response, orient_c, orient_s }
+    Fields { w, h, gx, gy, response, c4, s4 }
 }
 
 /// Detects corners in `img`.
@@ -263,7 +261,10 @@ pub fn detect_corners(img: &GrayImage, cfg: &DetectorConfig) -> Result<Vec<Corne
         }
     }
     let capped = cap_per_cell(peaks, w, h, cfg);
-    Ok(capped.into_iter().map(|(x, y, s)| refine(&f, x, y, s, cfg)).collect())
+    // The grid orientation around each corner: box means read at the corners alone.
+    let at: Vec<(usize, usize)> = capped.iter().map(|&(x, y, _)| (x, y)).collect();
+    let orientations = box_means_at([&f.c4, &f.s4], w, h, cfg.orientation_radius_px as usize, &at);
+    Ok(capped.into_iter().zip(orientations).map(|((x, y, s), around)| refine(&f, x, y, s, around, cfg)).collect())
 }
 
 /// Keeps at most `max_per_cell` strongest peaks in each cell of the grid.
@@ -287,8 +288,9 @@ fn cap_per_cell(
 
 /// Förstner refinement: the point nearest, in the least-squares sense, to every edge line through
 /// the window (each pixel's line is normal to its gradient), weighted by gradient energy and a
-/// Gaussian window; and the arms' direction over the same window.
-fn refine(f: &Fields, x: usize, y: usize, strength: f32, cfg: &DetectorConfig) -> Corner {
+/// Gaussian window; and the arms' direction over the same window. `around` is the box mean of
+/// |g|²·(cos 4φ, sin 4φ) over the orientation radius at the corner.
+fn refine(f: &Fields, x: usize, y: usize, strength: f32, around: [f32; 2], cfg: &DetectorConfig) -> Corner {
     let w = f.w;
     let rad = (2.0 * cfg.integration_sigma_px).ceil() as isize + 1;
     let s2 = 2.0 * (cfg.integration_sigma_px * 1.5).powi(2);
@@ -349,8 +351,7 @@ fn refine(f: &Fields, x: usize, y: usize, strength: f32, cfg: &DetectorConfig) -
         cy = ny;
     }
     // The grid orientation of the neighbourhood, or the corner's own where the area is too small.
-    let (ix, iy) = (x.min(f.w - 1), y.min(f.h - 1));
-    let (c, s) = (f.orient_c[iy * f.w + ix], f.orient_s[iy * f.w + ix]);
+    let [c, s] = around;
     let orientation = if cfg.orientation_radius_px > 0 && c * c + s * s > 0.0 {
         s.atan2(c) / 4.0
     } else {

@@ -553,7 +553,8 @@ impl EdgeRaster {
         if !(x >= 0.0 && y >= 0.0 && x < self.cells_x as f64 && y < self.cells_y as f64) {
             return usize::MAX;
         }
-        y as usize * self.cells_x as usize + x as usize
+        // Through `u32` (both lie in the raster): a float's cast to `usize` costs twice as much.
+        y as u32 as usize * self.cells_x as usize + x as u32 as usize
     }
 
     /// The direction bits of cell `cell` ([`EdgeRaster::cell_of`]); 0 for `usize::MAX`.

@@ -175,6 +175,55 @@ pub(crate) fn flat_level(values: &[f32]) -> f32 {
     *sample.select_nth_unstable_by(k, f32::total_cmp).1
 }
 
+/// [`box_mean`] of each of `planes` at the pixels `at` only (x < `w`, y < `h`; others are
+/// clamped in): for a mean read at a few pixels, such as a corner's neighbourhood, without a
+/// plane of means. The pixels are visited row by row while a window of rows, summed down each
+/// column in f64, slides down the planes; each pixel's mean sums its window's columns. The
+/// means agree with [`box_mean`]'s to f32 rounding (the sums are taken in another order).
+///
+/// # Runtime
+/// O(N·(w·h + |at|·r)).
+pub(crate) fn box_means_at<const N: usize>(
+    planes: [&[f32]; N],
+    w: usize,
+    h: usize,
+    r: usize,
+    at: &[(usize, usize)],
+) -> Vec<[f32; N]> {
+    let mut out = vec![[0f32; N]; at.len()];
+    if w == 0 || h == 0 {
+        return out;
+    }
+    let at: Vec<(usize, usize)> = at.iter().map(|&(x, y)| (x.min(w - 1), y.min(h - 1))).collect();
+    let mut order: Vec<usize> = (0..at.len()).collect();
+    order.sort_by_key(|&i| at[i].1);
+    let mut columns: [Vec<f64>; N] = std::array::from_fn(|_| vec![0f64; w]);
+    // Rows `lo..hi` are summed in `columns`.
+    let (mut lo, mut hi) = (0usize, 0usize);
+    for i in order {
+        let (x, y) = at[i];
+        let (y0, y1) = (y.saturating_sub(r), (y + r + 1).min(h));
+        if hi <= y0 {
+            // No row of the last window is in this one: start afresh.
+            columns.iter_mut().for_each(|c| c.fill(0.0));
+            (lo, hi) = (y0, y0);
+        }
+        for (column, plane) in columns.iter_mut().zip(&planes) {
+            for row in hi..y1 {
+                column.iter_mut().zip(&plane[row * w..(row + 1) * w]).for_each(|(c, &v)| *c += v as f64);
+            }
+            for row in lo..y0 {
+                column.iter_mut().zip(&plane[row * w..(row + 1) * w]).for_each(|(c, &v)| *c -= v as f64);
+            }
+        }
+        (lo, hi) = (y0, y1.max(hi));
+        let (x0, x1) = (x.saturating_sub(r), (x + r + 1).min(w));
+        let n = ((x1 - x0) * (y1 - y0)) as f64;
+        out[i] = std::array::from_fn(|k| (columns[k][x0..x1].iter().sum::<f64>() / n) as f32);
+    }
+    out
+}
+
 /// Mean over a `(2r+1)²` box, clamped at the borders: a running sum down each column of the
 /// rows' window sums (each from the row's running sum), in f64. A row's sums are kept from when
 /// the window reaches it until it leaves: `2r + 2` rows at a time, not the whole plane.
@@ -293,6 +342,26 @@ mod tests {
     fn box_mean_of_an_empty_plane_is_empty() {
         assert!(box_mean(&[], 0, 5, 2).is_empty());
         assert!(box_mean(&[], 4, 0, 2).is_empty());
+    }
+
+    #[test]
+    fn box_means_at_a_few_pixels_are_the_box_means_there() {
+        let (w, h) = (37, 29);
+        let a: Vec<f32> = (0..w * h).map(|i| (i * 7 % 11) as f32 * 130.0 - 400.0).collect();
+        let b: Vec<f32> = (0..w * h).map(|i| ((i * 13 % 17) as f32).powi(3)).collect();
+        // In any order, repeated, near and far apart, and outside (clamped in).
+        let at = [(3, 20), (0, 0), (36, 28), (10, 2), (10, 2), (5, 27), (20, 14), (40, 50), (19, 13)];
+        for r in [0, 1, 3, 8, 40] {
+            let (ma, mb) = (box_mean(&a, w, h, r), box_mean(&b, w, h, r));
+            for (&(x, y), got) in at.iter().zip(box_means_at([&a, &b], w, h, r, &at)) {
+                let k = y.min(h - 1) * w + x.min(w - 1);
+                for (g, want) in got.into_iter().zip([ma[k], mb[k]]) {
+                    assert!((g - want).abs() <= 1e-5 * want.abs().max(1.0), "r {r} at ({x}, {y}): {g} against {want}");
+                }
+            }
+        }
+        assert!(box_means_at([&a], w, h, 2, &[]).is_empty());
+        assert_eq!(box_means_at::<1>([&[]], 0, 0, 2, &[(0, 0)]), vec![[0.0]]);
     }
 
     #[test]

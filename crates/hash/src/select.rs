@@ -69,7 +69,10 @@ pub fn select_bases(
     // them, where detection is stable.
     let isolated = |i: usize| {
         let c = &eye[i];
-        eye.iter().enumerate().all(|(j, o)| j == i || (o.x - c.x).hypot(o.y - c.y) >= MIN_ISOLATION_PX)
+        // Squared lengths, not `hypot` (slow for its overflow guard, and asked n² times here).
+        eye.iter()
+            .enumerate()
+            .all(|(j, o)| j == i || (o.x - c.x).powi(2) + (o.y - c.y).powi(2) >= MIN_ISOLATION_PX.powi(2))
     };
     let mut order: Vec<usize> = (0..eye.len()).filter(|&i| eye[i].bisector.is_finite() && isolated(i)).collect();
     order.sort_by(|&a, &b| eye[b].strength.total_cmp(&eye[a].strength).then(a.cmp(&b)));
@@ -94,7 +97,7 @@ pub fn select_bases(
     for (ri, &i) in order.iter().enumerate() {
         for (rj, &j) in order.iter().enumerate().skip(ri + 1) {
             let (a, b) = (&eye[i], &eye[j]);
-            let l = ((a.x - b.x) as f64).hypot((a.y - b.y) as f64);
+            let l = (((a.x - b.x) as f64).powi(2) + ((a.y - b.y) as f64).powi(2)).sqrt();
             let tier = if within(full, l) {
                 0
             } else if within(part, l) {

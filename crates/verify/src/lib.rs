@@ -328,20 +328,29 @@ fn ln_gamma(x: f64) -> f64 {
     0.5 * (2.0 * std::f64::consts::PI).ln() + (x + 0.5) * t.ln() - t + a.ln()
 }
 
-/// Map points (map px) projected into the eye frame by `to_eye`, kept when inside the field.
-fn project(map: &[[f64; 2]], to_eye: &Similarity, field: (u32, u32), border: f64) -> Vec<(u32, [f64; 2])> {
+/// Map points (map px) projected into the eye frame by `to_eye`, kept when inside the field:
+/// written into `buf`, which keeps its length between calls (only ever growing to `map`'s), so
+/// that a verification's projections fill no buffer with zeros first.
+fn project<'a>(
+    map: &[[f64; 2]],
+    to_eye: &Similarity,
+    field: (u32, u32),
+    border: f64,
+    buf: &'a mut Vec<(u32, [f64; 2])>,
+) -> &'a [(u32, [f64; 2])] {
     let (w, h) = (field.0 as f64 - 1.0, field.1 as f64 - 1.0);
+    if buf.len() < map.len() {
+        buf.resize(map.len(), (0, [0.0; 2]));
+    }
     // Without a branch per point: a rotated field's box, which the map points fill, is up to
     // half outside the field, and which points are is a coin toss.
-    let mut out = vec![(0u32, [0.0; 2]); map.len()];
     let mut n = 0;
     for (i, &p) in map.iter().enumerate() {
         let q = to_eye.apply(p);
-        out[n] = (i as u32, q);
+        buf[n] = (i as u32, q);
         n += usize::from((q[0] >= border) & (q[1] >= border) & (q[0] <= w - border) & (q[1] <= h - border));
     }
-    out.truncate(n);
-    out
+    &buf[..n]
 }
 
 /// The map side of a verification: points (map px) with optional directions (radians, NaN
@@ -366,8 +375,10 @@ impl Gate<'_> {
         if !(e.is_finite() && m.is_finite()) {
             return true;
         }
-        let d = (m + self.rotation - e + 3.0 * std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
-            - std::f64::consts::PI;
+        // Within ±π by whole turns: a rounding instead of `rem_euclid` (a software `fmod`, and
+        // matching asks this millions of times a second).
+        let d = m + self.rotation - e;
+        let d = d - std::f64::consts::TAU * (d / std::f64::consts::TAU).round();
         d.abs() <= self.tolerance
     }
 }
@@ -384,6 +395,8 @@ fn correspond(
     shift: f64,
 ) -> Vec<(u32, u32, f64)> {
     let mut best: Vec<Option<(u32, f64)>> = vec![None; eye.points.len()];
+    // The eye features matched, in the order first matched: most poses tried match few of them.
+    let mut matched: Vec<u32> = Vec::new();
     // A feature farther than `tol + |shift|` cannot match: within that reach, the grid's cell
     // knows every candidate (the same nearest feature as the triangulation's, when it can match).
     let gated = tol + shift.abs() <= NEAR_PX;
@@ -393,11 +406,17 @@ fn correspond(
         if let Some((ei, _)) = nearest {
             let d = eye.residual(ei, q, shift);
             if d <= tol && best[ei].is_none_or(|(_, bd)| d < bd) && gate.agrees(eye, ei, mi) {
+                if best[ei].is_none() {
+                    matched.push(ei as u32);
+                }
                 best[ei] = Some((mi, d));
             }
         }
     }
-    best.iter().enumerate().filter_map(|(ei, b)| b.map(|(mi, d)| (ei as u32, mi, d))).collect()
+    matched.sort_unstable();
+    let mut out = Vec::with_capacity(matched.len());
+    out.extend(matched.iter().filter_map(|&ei| best[ei as usize].map(|(mi, d)| (ei, mi, d))));
+    out
 }
 
 /// The match tolerance of refine round `round` of `rounds`, eye px: from the search tolerance
@@ -437,8 +456,10 @@ pub fn verify(
         tolerance: cfg.direction_tolerance_deg.to_radians(),
     };
     let to_eye = initial.inverse()?;
-    let projected = project(map, &to_eye, field, cfg.border_px);
-    let matches = correspond(eye, &projected, cfg.search_tolerance_px, &gate(&to_eye), 0.0);
+    // One buffer for every projection of this verification.
+    let mut buf = Vec::new();
+    let projected = project(map, &to_eye, field, cfg.border_px, &mut buf);
+    let matches = correspond(eye, projected, cfg.search_tolerance_px, &gate(&to_eye), 0.0);
     if matches.len() < cfg.min_inliers {
         return None;
     }
@@ -492,8 +513,8 @@ pub fn verify(
     let rounds = cfg.refine_rounds.max(1);
     for round in 0..rounds {
         let to_eye = current.inverse()?;
-        let projected = project(map, &to_eye, field, cfg.border_px);
-        let inliers = correspond(eye, &projected, refine_tolerance(cfg, round, rounds), &gate(&to_eye), 0.0);
+        let projected = project(map, &to_eye, field, cfg.border_px, &mut buf);
+        let inliers = correspond(eye, projected, refine_tolerance(cfg, round, rounds), &gate(&to_eye), 0.0);
         if inliers.len() < cfg.min_inliers {
             return None;
         }
@@ -502,12 +523,13 @@ pub fn verify(
         current = Similarity::fit(&src, &dst)?;
     }
     let to_eye = current.inverse()?;
-    let projected = project(map, &to_eye, field, cfg.border_px);
-    let inliers = correspond(eye, &projected, cfg.inlier_tolerance_px, &gate(&to_eye), 0.0);
+    let projected = project(map, &to_eye, field, cfg.border_px, &mut buf);
+    let inliers = correspond(eye, projected, cfg.inlier_tolerance_px, &gate(&to_eye), 0.0);
     if inliers.len() < cfg.min_inliers {
         return None;
     }
-    let chance = chance_log10(inliers.len(), projected.len(), model_chance_rate(eye, cfg));
+    let tested = projected.len();
+    let chance = chance_log10(inliers.len(), tested, model_chance_rate(eye, cfg));
     // The pose reported: the same inliers refitted with their corners' shift along the bisectors,
     // then matched once more under that pose and shift and refitted (the decision's inliers are
     // not chosen with the shift: the extra freedom would let wrong poses gather more of them).
@@ -518,8 +540,8 @@ pub fn verify(
         Similarity::fit_with_shift(&src, &dst, &dirs, cfg.shift_ridge)
     };
     let (mut polished_to_eye, mut shift_px) = fit(&inliers).unwrap_or((to_eye, 0.0));
-    let projected_polished = project(map, &polished_to_eye, field, cfg.border_px);
-    let rematched = correspond(eye, &projected_polished, cfg.inlier_tolerance_px, &gate(&polished_to_eye), shift_px);
+    let projected_polished = project(map, &polished_to_eye, field, cfg.border_px, &mut buf);
+    let rematched = correspond(eye, projected_polished, cfg.inlier_tolerance_px, &gate(&polished_to_eye), shift_px);
     if rematched.len() >= inliers.len() {
         if let Some(refit) = fit(&rematched) {
             (polished_to_eye, shift_px) = refit;
@@ -529,8 +551,8 @@ pub fn verify(
     // corner that blur or a neighbouring edge has pulled aside still counts as a match, and in a
     // weak pose a few such corners weigh on the fit.
     if let Some(tol) = cfg.polish_tolerance_px.filter(|&t| t < cfg.inlier_tolerance_px) {
-        let projected_polished = project(map, &polished_to_eye, field, cfg.border_px);
-        let closest = correspond(eye, &projected_polished, tol, &gate(&polished_to_eye), shift_px);
+        let projected_polished = project(map, &polished_to_eye, field, cfg.border_px, &mut buf);
+        let closest = correspond(eye, projected_polished, tol, &gate(&polished_to_eye), shift_px);
         if closest.len() >= cfg.min_inliers {
             if let Some(refit) = fit(&closest) {
                 (polished_to_eye, shift_px) = refit;
@@ -549,7 +571,7 @@ pub fn verify(
         transform,
         inliers: inliers.iter().map(|m| (m.0, m.1)).collect(),
         residuals_px: inliers.iter().map(|m| m.2).collect(),
-        tested: projected.len(),
+        tested,
         rms_px: (sq / inliers.len() as f64).sqrt(),
         shift_px,
         chance_log10: chance,
@@ -575,8 +597,9 @@ pub fn explained(
         rotation: to_eye.angle(),
         tolerance: cfg.direction_tolerance_deg.to_radians(),
     };
-    let projected = project(map.points, &to_eye, eye.field, cfg.border_px);
-    for (ei, _, _) in correspond(eye, &projected, tol, &gate, shift_px) {
+    let mut buf = Vec::new();
+    let projected = project(map.points, &to_eye, eye.field, cfg.border_px, &mut buf);
+    for (ei, _, _) in correspond(eye, projected, tol, &gate, shift_px) {
         flags[ei as usize] = true;
     }
     flags
@@ -598,7 +621,8 @@ pub fn explained(
 /// ```
 pub fn holes(eye: &EyeFeatures, map_points: &[[f64; 2]], transform: &Similarity, border_px: f64) -> (usize, usize) {
     let Some(to_eye) = transform.inverse() else { return (0, 0) };
-    let inside = project(map_points, &to_eye, eye.field, border_px);
+    let mut buf = Vec::new();
+    let inside = project(map_points, &to_eye, eye.field, border_px, &mut buf);
     let holes = inside.iter().filter(|&&(_, q)| eye.nearest_within_reach(q).is_none()).count();
     (holes, inside.len())
 }
@@ -620,13 +644,14 @@ pub fn local_chance_rate(eye: &EyeFeatures, map: MapPoints, transform: &Similari
         tolerance: cfg.direction_tolerance_deg.to_radians(),
     };
     let (mut matched, mut tested) = (0usize, 0usize);
+    let mut buf = Vec::new();
     for radius in [4.0, 9.0, 16.0] {
         for k in 0..8 {
             let t = k as f64 * std::f64::consts::FRAC_PI_4 + radius * 0.1;
             let shifted = Similarity { tx: to_eye.tx + radius * t.cos(), ty: to_eye.ty + radius * t.sin(), ..to_eye };
-            let projected = project(map.points, &shifted, eye.field, cfg.border_px);
+            let projected = project(map.points, &shifted, eye.field, cfg.border_px, &mut buf);
             tested += projected.len();
-            matched += correspond(eye, &projected, cfg.inlier_tolerance_px, &gate, 0.0).len();
+            matched += correspond(eye, projected, cfg.inlier_tolerance_px, &gate, 0.0).len();
         }
     }
     if tested == 0 {
@@ -690,6 +715,31 @@ mod tests {
             assert!(!want.is_empty(), "tol {tol}: no matches to compare");
             assert_eq!(got, want, "tol {tol}, shift {shift}");
         }
+    }
+
+    #[test]
+    fn the_direction_gate_measures_angles_by_whole_turns() {
+        // The gate's angle between a map direction turned by the pose and an eye direction, as
+        // `rem_euclid` measures it, for angles of any size; none near the tolerance, where the
+        // two roundings could differ.
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        let mut tested = 0;
+        for _ in 0..20_000 {
+            let (e, m, rotation) =
+                (rng.random_range(-7.0..7.0), rng.random_range(-7.0..7.0), rng.random_range(-3.2..3.2));
+            let tolerance = rng.random_range(0.1..3.0);
+            let pi = std::f64::consts::PI;
+            let want = ((m + rotation - e + 3.0 * pi).rem_euclid(std::f64::consts::TAU) - pi).abs();
+            if (want - tolerance).abs() < 1e-9 {
+                continue;
+            }
+            let eye = EyeFeatures::new(vec![[5.0, 5.0]], (10, 10)).unwrap().with_directions(vec![e]);
+            let map_dirs = [m];
+            let gate = Gate { map_dirs: &map_dirs, rotation, tolerance };
+            assert_eq!(gate.agrees(&eye, 0, 0), want <= tolerance, "e {e}, m {m}, rotation {rotation}");
+            tested += 1;
+        }
+        assert!(tested > 19_000);
     }
 
     #[test]

@@ -13,7 +13,8 @@ const CELL_PX: f64 = 4.0;
 /// within `reach` — the only neighbours matching asks for — and one cell's list, not a walk
 /// through the Delaunay triangulation, answers the look-up.
 pub(crate) struct ReachGrid {
-    reach: f64,
+    /// The largest squared distance whose square root is at most the reach ([`largest_square_within`]).
+    reach2: f64,
     field: (f64, f64),
     cols: usize,
     rows: usize,
@@ -54,7 +55,7 @@ impl ReachGrid {
             ids[next[c] as usize] = i;
             next[c] += 1;
         }
-        Self { reach, field: (field.0 as f64, field.1 as f64), cols, rows, starts, ids }
+        Self { reach2: largest_square_within(reach), field: (field.0 as f64, field.1 as f64), cols, rows, starts, ids }
     }
 
     /// The nearest of `points` (those the grid was built from) to `q` and its distance, when it
@@ -69,7 +70,11 @@ impl ReachGrid {
         if !(q[0] >= 0.0 && q[1] >= 0.0 && q[0] < self.field.0 && q[1] < self.field.1) {
             return None;
         }
-        let (cx, cy) = (((q[0] / CELL_PX) as usize).min(self.cols - 1), ((q[1] / CELL_PX) as usize).min(self.rows - 1));
+        // Through `u32`: `q` lies in the field, and a float's saturating cast to `u32` takes
+        // half the instructions of one to `usize` (the look-up's own cost, called tens of
+        // thousands of times a query).
+        let (cx, cy) = ((q[0] / CELL_PX) as u32 as usize, (q[1] / CELL_PX) as u32 as usize);
+        let (cx, cy) = (cx.min(self.cols - 1), cy.min(self.rows - 1));
         let c = cy * self.cols + cx;
         let mut best: Option<(usize, f64)> = None;
         for &i in &self.ids[self.starts[c] as usize..self.starts[c + 1] as usize] {
@@ -79,21 +84,33 @@ impl ReachGrid {
                 best = Some((i as usize, d2));
             }
         }
-        best.filter(|&(_, d2)| within(d2, self.reach))
+        best.filter(|&(_, d2)| d2 <= self.reach2)
     }
 }
 
-/// Whether `d2.sqrt() <= r`, exactly, for a squared distance `d2` (≥ 0 or NaN), taking the root
-/// only where `d2` is within a billionth of `r²` (where the rounding of `r²` could decide it).
-fn within(d2: f64, r: f64) -> bool {
-    let r2 = r * r;
-    if d2 < r2 * (1.0 - 1e-9) {
-        true
-    } else if d2 > r2 * (1.0 + 1e-9) {
-        false
-    } else {
-        d2.sqrt() <= r
+/// The largest `t` with `t.sqrt() <= r` (a square root is correctly rounded, so monotonic): a
+/// squared distance `d2` lies within `r` exactly when `d2 <= t`. Without it, the look-up took
+/// the root of every candidate near the reach, and the compiler, turning the test into selects,
+/// of every candidate at all: a root's latency on each look-up. +∞ for `r = +∞`, −∞ for a
+/// negative or NaN `r` (nothing lies within).
+fn largest_square_within(r: f64) -> f64 {
+    if r.is_nan() || r < 0.0 {
+        return f64::NEG_INFINITY;
     }
+    if r == f64::INFINITY {
+        return f64::INFINITY;
+    }
+    // The float just below or above a finite t ≥ 0 is one step of its bits away (this crate's
+    // MSRV has no `next_up`).
+    let (below, above) = (|t: f64| f64::from_bits(t.to_bits() - 1), |t: f64| f64::from_bits(t.to_bits() + 1));
+    let mut t = r * r;
+    while t.sqrt() > r {
+        t = below(t);
+    }
+    while above(t).sqrt() <= r {
+        t = above(t);
+    }
+    t
 }
 
 #[cfg(test)]
@@ -135,16 +152,18 @@ mod tests {
     }
 
     #[test]
-    fn within_says_what_the_square_root_says() {
+    fn the_largest_square_within_says_what_the_square_root_says() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
-        for r in [0.0f64, 1.0, 3.0, 5.0, 9.5, 0.1] {
-            let r2 = r * r;
-            // The squares about r², the floats either side of it, and NaN.
-            let mut tries = vec![r2, r2.next_up(), r2.next_down(), f64::NAN, f64::INFINITY];
-            tries.extend((0..2000).map(|_| r2 * rng.random_range(0.999_999_998..1.000_000_002)));
-            tries.extend((0..2000).map(|_| rng.random_range(0.0..(2.0 * r2).max(1.0))));
+        for r in [0.0f64, 1.0, 3.0, 5.0, 9.5, 0.1, 1e-300, 7.3e12, f64::INFINITY, f64::NAN, -1.0] {
+            let (r2, t) = (r * r, largest_square_within(r));
+            // The squares about r², the floats either side of it and of the threshold, and NaN.
+            let mut tries =
+                vec![r2, r2.next_up(), r2.next_down(), t, t.next_up(), t.next_down(), f64::NAN, f64::INFINITY, 0.0];
+            let base = if r2.is_finite() && r2 > 0.0 { r2 } else { 1.0 };
+            tries.extend((0..2000).map(|_| base * rng.random_range(0.999_999_998..1.000_000_002)));
+            tries.extend((0..2000).map(|_| rng.random_range(0.0..(2.0 * base).clamp(1.0, 1e300))));
             for d2 in tries.into_iter().filter(|d2| d2.is_nan() || *d2 >= 0.0) {
-                assert_eq!(within(d2, r), d2.sqrt() <= r, "d² = {d2}, r = {r}");
+                assert_eq!(d2 <= t, d2.sqrt() <= r, "d² = {d2}, r = {r}");
             }
         }
     }

@@ -34,9 +34,10 @@ impl Similarity {
         [self.a * p[0] - self.b * p[1] + self.tx, self.b * p[0] + self.a * p[1] + self.ty]
     }
 
-    /// Scale, `hypot(a, b)`.
+    /// Scale, `√(a² + b²)`: not `hypot`, whose guard against overflow is slow and not needed
+    /// at a pose's magnitudes (a verification's RANSAC asks for two scales per model).
     pub fn scale(&self) -> f64 {
-        self.a.hypot(self.b)
+        (self.a * self.a + self.b * self.b).sqrt()
     }
 
     /// Angle, radians in `(-π, π]`.

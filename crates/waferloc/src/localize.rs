@@ -925,9 +925,12 @@ impl<'m> Localizer<'m> {
             let q = to_eye.apply(*m);
             for e in eye.points() {
                 let c = [(q[0] + e[0]) / 2.0 / CELL, (q[1] + e[1]) / 2.0 / CELL];
-                if c[0] >= 0.0 && c[1] >= 0.0 && (c[0] as usize) < cw && (c[1] as usize) < ch {
-                    let k = c[1] as usize * cw + c[0] as usize;
-                    votes[k] = votes[k].saturating_add(1);
+                if c[0] >= 0.0 && c[1] >= 0.0 {
+                    // Through `u32`, cheaper than a float's cast to `usize` (a midpoint per pair).
+                    let (x, y) = (c[0] as u32 as usize, c[1] as u32 as usize);
+                    if x < cw && y < ch {
+                        votes[y * cw + x] = votes[y * cw + x].saturating_add(1);
+                    }
                 }
             }
         }
