@@ -59,13 +59,19 @@ impl HasPosition for Vertex {
     }
 }
 
+/// The triangulation of an eye-point's features.
+type Triangulation2 = DelaunayTriangulation<Vertex, (), (), (), HierarchyHintGenerator<f64>>;
+
 /// The eye-point's features with a Voronoi (Delaunay) structure for nearest-neighbour look-up.
 pub struct EyeFeatures {
     points: Vec<[f64; 2]>,
     directions: Vec<f64>,
     /// Unit vectors of `directions`, zero where a point has none (or all zero without directions).
     units: Vec<[f64; 2]>,
-    tri: DelaunayTriangulation<Vertex, (), (), (), HierarchyHintGenerator<f64>>,
+    /// Built at the first look-up that needs it: matching asks the grid below, so a query
+    /// hardly ever does (only tolerances wider than its reach), and building it was 1.5 % of
+    /// a query's instructions.
+    tri: std::sync::OnceLock<Option<Triangulation2>>,
     /// The features within [`NEAR_PX`] of each 4-px cell: matching, which wants no neighbour
     /// farther than that, looks its neighbours up there instead of in the triangulation.
     reach: ReachGrid,
@@ -88,17 +94,32 @@ const NEAR_PX: f64 = 5.0;
 const MIN_RANSAC_SUPPORT: f64 = 0.5;
 
 impl EyeFeatures {
-    /// Triangulates the eye-point's feature points (eye px) of a `field` = `(w, h)` image.
+    /// The eye-point's feature points (eye px) of a `field` = `(w, h)` image, ready for
+    /// look-ups; refused when a coordinate is NaN, infinite or too large to triangulate.
     ///
     /// # Runtime
-    /// O(n log n).
+    /// O(n) and the reach grid's cells; the triangulation, O(n log n), at the first
+    /// [`EyeFeatures::nearest`].
     pub fn new(points: Vec<[f64; 2]>, field: (u32, u32)) -> Result<Self, VerifyError> {
-        let verts: Vec<Vertex> =
-            points.iter().enumerate().map(|(i, p)| Vertex { p: Point2::new(p[0], p[1]), id: i as u32 }).collect();
-        let tri = DelaunayTriangulation::bulk_load(verts).map_err(|_| VerifyError::BadPoint)?;
+        // What the triangulation would refuse, refused now: it is built only when first asked.
+        if points.iter().flatten().any(|&c| spade::validate_coordinate(c).is_err()) {
+            return Err(VerifyError::BadPoint);
+        }
         let units = vec![[0.0; 2]; points.len()];
         let reach = ReachGrid::new(&points, field, NEAR_PX);
-        Ok(Self { points, directions: Vec::new(), units, tri, reach, field })
+        Ok(Self { points, directions: Vec::new(), units, tri: std::sync::OnceLock::new(), reach, field })
+    }
+
+    /// The triangulation, built at the first call (`None` if spade refuses the points, which
+    /// [`EyeFeatures::new`] has checked it will not).
+    fn triangulation(&self) -> Option<&Triangulation2> {
+        self.tri
+            .get_or_init(|| {
+                let verts =
+                    self.points.iter().enumerate().map(|(i, p)| Vertex { p: Point2::new(p[0], p[1]), id: i as u32 });
+                DelaunayTriangulation::bulk_load(verts.collect()).ok()
+            })
+            .as_ref()
     }
 
     /// Adds each point's direction (radians; NaN where unknown), such as a corner's bisector:
@@ -133,7 +154,7 @@ impl EyeFeatures {
     /// # Runtime
     /// O(log n) expected with the hierarchy hint generator.
     pub fn nearest(&self, q: [f64; 2]) -> Option<(usize, f64)> {
-        let v = self.tri.nearest_neighbor(Point2::new(q[0], q[1]))?;
+        let v = self.triangulation()?.nearest_neighbor(Point2::new(q[0], q[1]))?;
         let d = v.data();
         let (dx, dy) = (d.p.x - q[0], d.p.y - q[1]);
         Some((d.id as usize, (dx * dx + dy * dy).sqrt()))
@@ -673,6 +694,17 @@ mod tests {
     fn lcg_points(n: usize, seed: u64, side: f64) -> Vec<[f64; 2]> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         (0..n).map(|_| [rng.random_range(0.0..side), rng.random_range(0.0..side)]).collect()
+    }
+
+    #[test]
+    fn points_that_cannot_be_triangulated_are_refused_up_front() {
+        for bad in [f64::NAN, f64::INFINITY, -1e70, 1e-300] {
+            assert_eq!(EyeFeatures::new(vec![[1.0, 2.0], [bad, 3.0]], (10, 10)).err(), Some(VerifyError::BadPoint));
+        }
+        // The triangulation, built at the first look-up, answers like brute force.
+        let eye = EyeFeatures::new(vec![[1.0, 2.0], [0.0, 7.5], [-3.0, 1e6]], (10, 10)).unwrap();
+        assert_eq!(eye.nearest([0.5, 6.0]).map(|(i, _)| i), Some(1));
+        assert_eq!(eye.nearest([0.5, 6.0]), brute_force_nearest(eye.points(), [0.5, 6.0]));
     }
 
     #[test]
