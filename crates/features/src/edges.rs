@@ -553,7 +553,8 @@ impl EdgeRaster {
         if !(x >= 0.0 && y >= 0.0 && x < self.cells_x as f64 && y < self.cells_y as f64) {
             return usize::MAX;
         }
-        // Through `u32` (both lie in the raster): a float's cast to `usize` costs twice as much.
+        // Through `u32` (both lie in the raster): a float's cast to `usize` takes more
+        // instructions.
         y as u32 as usize * self.cells_x as usize + x as u32 as usize
     }
 

@@ -68,9 +68,8 @@ pub struct EyeFeatures {
     directions: Vec<f64>,
     /// Unit vectors of `directions`, zero where a point has none (or all zero without directions).
     units: Vec<[f64; 2]>,
-    /// Built at the first look-up that needs it: matching asks the grid below, so a query
-    /// hardly ever does (only tolerances wider than its reach), and building it was 1.5 % of
-    /// a query's instructions.
+    /// Built at the first look-up that needs it: matching asks the grid below, so a query at
+    /// the default tolerances never does (only a tolerance wider than the grid's reach).
     tri: std::sync::OnceLock<Option<Triangulation2>>,
     /// The features within [`NEAR_PX`] of each 4-px cell: matching, which wants no neighbour
     /// farther than that, looks its neighbours up there instead of in the triangulation.

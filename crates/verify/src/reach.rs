@@ -70,9 +70,9 @@ impl ReachGrid {
         if !(q[0] >= 0.0 && q[1] >= 0.0 && q[0] < self.field.0 && q[1] < self.field.1) {
             return None;
         }
-        // Through `u32`: `q` lies in the field, and a float's saturating cast to `u32` takes
-        // half the instructions of one to `usize` (the look-up's own cost, called tens of
-        // thousands of times a query).
+        // Through `u32`: `q` lies in the field, and without AVX-512 a float's saturating cast
+        // to `usize` takes more instructions than one to `u32` (tens of thousands of look-ups
+        // a query).
         let (cx, cy) = ((q[0] / CELL_PX) as u32 as usize, (q[1] / CELL_PX) as u32 as usize);
         let (cx, cy) = (cx.min(self.cols - 1), cy.min(self.rows - 1));
         let c = cy * self.cols + cx;
@@ -89,10 +89,10 @@ impl ReachGrid {
 }
 
 /// The largest `t` with `t.sqrt() <= r` (a square root is correctly rounded, so monotonic): a
-/// squared distance `d2` lies within `r` exactly when `d2 <= t`. Without it, the look-up took
-/// the root of every candidate near the reach, and the compiler, turning the test into selects,
-/// of every candidate at all: a root's latency on each look-up. +∞ for `r = +∞`, −∞ for a
-/// negative or NaN `r` (nothing lies within).
+/// squared distance `d2` lies within `r` exactly when `d2 <= t`. The look-up used to take the
+/// root where `d2` lay within a billionth of `r²`; the compiler turned that test into selects,
+/// so every look-up took a root and waited for it. +∞ for `r = +∞`, −∞ for a negative or NaN
+/// `r` (nothing lies within).
 fn largest_square_within(r: f64) -> f64 {
     if r.is_nan() || r < 0.0 {
         return f64::NEG_INFINITY;
