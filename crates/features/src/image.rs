@@ -216,7 +216,8 @@ pub(crate) fn box_means_at<const N: usize>(
                 column.iter_mut().zip(&plane[row * w..(row + 1) * w]).for_each(|(c, &v)| *c -= v as f64);
             }
         }
-        (lo, hi) = (y0, y1.max(hi));
+        // (The pixels come in row order, so the window only moves down: `y1 ≥ hi`.)
+        (lo, hi) = (y0, y1);
         let (x0, x1) = (x.saturating_sub(r), (x + r + 1).min(w));
         let n = ((x1 - x0) * (y1 - y0)) as f64;
         out[i] = std::array::from_fn(|k| (columns[k][x0..x1].iter().sum::<f64>() / n) as f32);

@@ -929,7 +929,8 @@ impl<'m> Localizer<'m> {
                     // Through `u32`, cheaper than a float's cast to `usize` (a midpoint per pair).
                     let (x, y) = (c[0] as u32 as usize, c[1] as u32 as usize);
                     if x < cw && y < ch {
-                        votes[y * cw + x] = votes[y * cw + x].saturating_add(1);
+                        let k = y * cw + x;
+                        votes[k] = votes[k].saturating_add(1);
                     }
                 }
             }
