@@ -2,6 +2,7 @@
 //! thin lines and narrow gaps, and a Richardson–Lucy deconvolution by its own blur gives some of
 //! them back.
 
+use crate::edges::SmoothedGradient;
 use crate::image::{gaussian_kernel, separable_blur, GrayImage};
 use crate::plane::Plane;
 
@@ -31,12 +32,29 @@ const MIN_RIDGES: usize = 50;
 /// assert!((blur_sigma_px(&blurred).unwrap() - 1.5).abs() < 0.3);
 /// ```
 pub fn blur_sigma_px(img: &GrayImage) -> Option<f32> {
+    blur_sigma_px_of(&SmoothedGradient::magnitude_only(img, INNER_PX))
+}
+
+/// [`blur_sigma_px`] of the image whose smoothed gradient is `gradient`: its inner smoothing
+/// when `gradient` is smoothed by 1 px, as the default edge samples are ([`EdgeConfig`]), so
+/// that the two read one gradient; else it computes its own.
+///
+/// [`EdgeConfig`]: crate::EdgeConfig
+pub fn blur_sigma_px_of(gradient: &SmoothedGradient<'_>) -> Option<f32> {
+    let img = gradient.image();
     let (w, h) = (img.width() as usize, img.height() as usize);
     if w < 8 || h < 8 {
         return None;
     }
-    let inner = gradient2(&separable_blur(img.pixels(), w, h, &gaussian_kernel(INNER_PX)), w, h);
-    let outer = gradient2(&separable_blur(img.pixels(), w, h, &gaussian_kernel(OUTER_PX)), w, h);
+    let own;
+    let inner = if gradient.sigma_px() == INNER_PX {
+        gradient.magnitude2()
+    } else {
+        own = SmoothedGradient::magnitude_only(img, INNER_PX);
+        own.magnitude2()
+    };
+    let outer = SmoothedGradient::magnitude_only(img, OUTER_PX);
+    let outer = outer.magnitude2();
     // Ridges of the inner gradient: maxima along x or y, 4 px from the border. Each row's are
     // gathered without a branch per pixel (over noise, a pixel is a ridge at random), then kept.
     let mut ridges: Vec<(f32, usize)> = Vec::new();
@@ -75,19 +93,6 @@ pub fn blur_sigma_px(img: &GrayImage) -> Option<f32> {
     let mid = sigma2.len() / 2;
     let s2 = *sigma2.select_nth_unstable_by(mid, f32::total_cmp).1;
     s2.is_finite().then(|| s2.sqrt())
-}
-
-/// Squared central-difference gradient magnitude, zero on the border.
-fn gradient2(smooth: &[f32], w: usize, h: usize) -> Plane {
-    let mut m2 = Plane::zeroed(w * h);
-    for y in 1..h - 1 {
-        let (up, row, down) = (&smooth[(y - 1) * w..y * w], &smooth[y * w..(y + 1) * w], &smooth[(y + 1) * w..]);
-        for (x, m) in m2[y * w + 1..(y + 1) * w - 1].iter_mut().enumerate() {
-            let (gx, gy) = (0.5 * (row[x + 2] - row[x]), 0.5 * (down[x + 1] - up[x + 1]));
-            *m = gx * gx + gy * gy;
-        }
-    }
-    m2
 }
 
 /// The image blurred by a Gaussian of σ `sigma_px`, clamped at the borders (the image itself for
@@ -191,6 +196,25 @@ mod tests {
                 assert!((other - got).abs() < 1e-3, "seed {seed}: {other} against {got}");
             }
         }
+    }
+
+    #[test]
+    fn the_estimate_reads_a_shared_gradient_as_it_reads_its_own() {
+        for (seed, sigma) in [(1, 0.0f32), (2, 1.0), (3, 1.8)] {
+            let img = layout(sigma, seed);
+            let own = blur_sigma_px(&img);
+            assert!(own.is_some());
+            // The edge samples' default gradient (1 px) is read; any other is not.
+            for smoothing in [1.0f32, 0.7, 2.5] {
+                assert_eq!(
+                    blur_sigma_px_of(&SmoothedGradient::new(&img, smoothing)),
+                    own,
+                    "seed {seed}, {smoothing} px"
+                );
+            }
+        }
+        let tiny = GrayImage::new(5, 5, vec![1.0; 25]).unwrap();
+        assert_eq!(blur_sigma_px_of(&SmoothedGradient::new(&tiny, 1.0)), None);
     }
 
     #[test]

@@ -291,52 +291,23 @@ fn cap_per_cell(
 /// Gaussian window; and the arms' direction over the same window. `around` is the box mean of
 /// |g|²·(cos 4φ, sin 4φ) over the orientation radius at the corner.
 fn refine(f: &Fields, x: usize, y: usize, strength: f32, around: [f32; 2], cfg: &DetectorConfig) -> Corner {
-    let w = f.w;
-    let rad = (2.0 * cfg.integration_sigma_px).ceil() as isize + 1;
-    let s2 = 2.0 * (cfg.integration_sigma_px * 1.5).powi(2);
+    let window = Window {
+        rad: (2.0 * cfg.integration_sigma_px).ceil() as isize + 1,
+        s2: 2.0 * (cfg.integration_sigma_px * 1.5).powi(2),
+    };
     let (mut cx, mut cy) = (x as f32, y as f32);
-    let mut orient = (0f32, 0f32);
-    let mut arms = (0f32, 0f32, 0f32);
     let passes = if cfg.subpixel { 2 } else { 1 };
+    // The arms of the last window read (centred where the pass began), summed with its tensor
+    // when that pass is the last there can be, else read again.
+    let mut arms = None;
+    let mut last_centre = (cx, cy);
     for pass in 0..passes {
-        let (ix, iy) = (cx.round() as isize, cy.round() as isize);
-        let (mut a, mut b, mut c, mut bx, mut by) = (0f64, 0f64, 0f64, 0f64, 0f64);
-        orient = (0.0, 0.0);
-        arms = (0.0, 0.0, 0.0);
-        for dy in -rad..=rad {
-            let yy = iy + dy;
-            if yy < 0 || yy >= f.h as isize {
-                continue;
-            }
-            for dx in -rad..=rad {
-                let xx = ix + dx;
-                if xx < 0 || xx >= w as isize {
-                    continue;
-                }
-                let (px, py) = (xx as f32, yy as f32);
-                let d2 = (px - cx).powi(2) + (py - cy).powi(2);
-                let wt = (-d2 / s2).exp();
-                let (gx, gy) = (f.gx[yy as usize * w + xx as usize], f.gy[yy as usize * w + xx as usize]);
-                let (gxx, gyy, gxy) = ((gx * gx * wt) as f64, (gy * gy * wt) as f64, (gx * gy * wt) as f64);
-                a += gxx;
-                b += gxy;
-                c += gyy;
-                bx += gxx * px as f64 + gxy * py as f64;
-                by += gxy * px as f64 + gyy * py as f64;
-                // e^{4iφ} weighted by |g|²: angle 4φ, magnitude |g|².
-                let (re2, im2) = (gx * gx - gy * gy, 2.0 * gx * gy);
-                let n = (gx * gx + gy * gy).max(1e-20);
-                orient.0 += wt * (re2 * re2 - im2 * im2) / n;
-                orient.1 += wt * (2.0 * re2 * im2) / n;
-                let e = wt * (gx * gx + gy * gy);
-                arms.0 += e * (px - cx);
-                arms.1 += e * (py - cy);
-                arms.2 += e;
-            }
-        }
-        if pass == passes - 1 && !cfg.subpixel {
+        last_centre = (cx, cy);
+        if !cfg.subpixel {
             break;
         }
+        let ([a, b, c, bx, by], pass_arms) = window.tensor(f, cx, cy, pass == passes - 1);
+        arms = pass_arms;
         let det = a * c - b * b;
         let tr = a + c;
         if det <= 1e-3 * tr * tr || tr <= 0.0 {
@@ -350,17 +321,104 @@ fn refine(f: &Fields, x: usize, y: usize, strength: f32, around: [f32; 2], cfg: 
         cx = nx;
         cy = ny;
     }
+    let (wx, wy) = last_centre;
+    let arms = arms.unwrap_or_else(|| window.arms(f, wx, wy));
     // The grid orientation of the neighbourhood, or the corner's own where the area is too small.
     let [c, s] = around;
     let orientation = if cfg.orientation_radius_px > 0 && c * c + s * s > 0.0 {
         s.atan2(c) / 4.0
     } else {
+        let orient = window.orientation(f, wx, wy);
         orient.1.atan2(orient.0) / 4.0
     };
     // The arms' pull must be a fair part of the window radius to give a direction.
     let pull = (arms.0 * arms.0 + arms.1 * arms.1).sqrt() / arms.2.max(1e-20);
     let bisector = if pull > 0.25 { arms.1.atan2(arms.0) } else { f32::NAN };
     Corner { x: cx, y: cy, strength, orientation: wrap_quarter(orientation), bisector }
+}
+
+/// The Gaussian window of [`refine`]: radius `rad` px about the pixel nearest its centre, weight
+/// `exp(−d² / s2)`. Each sum below visits its pixels in the same order (row by row, those inside
+/// the image) and weighs them alike, so that a sum read apart is the sum read together.
+struct Window {
+    rad: isize,
+    s2: f32,
+}
+
+/// Sums of the arms' direction: gradient energy times the offset from the centre, and the energy.
+type Arms = (f32, f32, f32);
+
+impl Window {
+    /// Calls `visit(px, py, weight, gx, gy)` for each pixel of the window centred on `(cx, cy)`.
+    #[inline]
+    fn visit(&self, f: &Fields, cx: f32, cy: f32, mut visit: impl FnMut(f32, f32, f32, f32, f32)) {
+        let (ix, iy) = (cx.round() as isize, cy.round() as isize);
+        for dy in -self.rad..=self.rad {
+            let yy = iy + dy;
+            if yy < 0 || yy >= f.h as isize {
+                continue;
+            }
+            for dx in -self.rad..=self.rad {
+                let xx = ix + dx;
+                if xx < 0 || xx >= f.w as isize {
+                    continue;
+                }
+                let (px, py) = (xx as f32, yy as f32);
+                let d2 = (px - cx).powi(2) + (py - cy).powi(2);
+                let wt = (-d2 / self.s2).exp();
+                let i = yy as usize * f.w + xx as usize;
+                visit(px, py, wt, f.gx[i], f.gy[i]);
+            }
+        }
+    }
+
+    /// Förstner's sums `[Σgx², Σgxgy, Σgy², bx, by]` over the window, and its arms when
+    /// `with_arms`.
+    fn tensor(&self, f: &Fields, cx: f32, cy: f32, with_arms: bool) -> ([f64; 5], Option<Arms>) {
+        let (mut a, mut b, mut c, mut bx, mut by) = (0f64, 0f64, 0f64, 0f64, 0f64);
+        let mut arms = (0f32, 0f32, 0f32);
+        self.visit(f, cx, cy, |px, py, wt, gx, gy| {
+            let (gxx, gyy, gxy) = ((gx * gx * wt) as f64, (gy * gy * wt) as f64, (gx * gy * wt) as f64);
+            a += gxx;
+            b += gxy;
+            c += gyy;
+            bx += gxx * px as f64 + gxy * py as f64;
+            by += gxy * px as f64 + gyy * py as f64;
+            if with_arms {
+                add_arms(&mut arms, px - cx, py - cy, wt, gx, gy);
+            }
+        });
+        ([a, b, c, bx, by], with_arms.then_some(arms))
+    }
+
+    /// The arms' sums over the window.
+    fn arms(&self, f: &Fields, cx: f32, cy: f32) -> Arms {
+        let mut arms = (0f32, 0f32, 0f32);
+        self.visit(f, cx, cy, |px, py, wt, gx, gy| add_arms(&mut arms, px - cx, py - cy, wt, gx, gy));
+        arms
+    }
+
+    /// e^{4iφ} weighted by |g|² (angle 4φ, magnitude |g|²) summed over the window: the corner's
+    /// own grid orientation, for where the neighbourhood's box has no gradient.
+    fn orientation(&self, f: &Fields, cx: f32, cy: f32) -> (f32, f32) {
+        let mut orient = (0f32, 0f32);
+        self.visit(f, cx, cy, |_, _, wt, gx, gy| {
+            let (re2, im2) = (gx * gx - gy * gy, 2.0 * gx * gy);
+            let n = (gx * gx + gy * gy).max(1e-20);
+            orient.0 += wt * (re2 * re2 - im2 * im2) / n;
+            orient.1 += wt * (2.0 * re2 * im2) / n;
+        });
+        orient
+    }
+}
+
+/// Adds one pixel's gradient energy `wt·|g|²` and its pull `(ox, oy)` from the centre to `arms`.
+#[inline]
+fn add_arms(arms: &mut Arms, ox: f32, oy: f32, wt: f32, gx: f32, gy: f32) {
+    let e = wt * (gx * gx + gy * gy);
+    arms.0 += e * ox;
+    arms.1 += e * oy;
+    arms.2 += e;
 }
 
 /// Wraps an angle into `[-π/4, π/4)`.

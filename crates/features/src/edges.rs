@@ -76,16 +76,106 @@ pub struct EdgeSample {
     pub orientation: f32,
 }
 
-/// The gradient of `img` smoothed by `sigma` (central differences), where it is a ridge across
-/// the edge (its squared magnitude at least that of both neighbours along the gradient, to the
-/// nearest of four directions): edges one pixel wide. Zero elsewhere and within two pixels of
-/// the border.
-struct Ridges {
-    width: usize,
+/// The gradient of an image smoothed by a Gaussian, by central differences `f(x + 1) − f(x − 1)`
+/// (not halved), and its squared magnitude; zero within a pixel of the border. What an
+/// eye-point's edge samples ([`edge_samples_of`]) and its blur estimate
+/// ([`crate::blur_sigma_px_of`]) both read, so that a view's is computed once.
+///
+/// ```
+/// use waferloc_features::{blur_sigma_px, blur_sigma_px_of, edge_samples, edge_samples_of, EdgeConfig, GrayImage, SmoothedGradient};
+/// let px: Vec<f32> = (0..64 * 64).map(|i| if (i % 64 / 16 + i / 64 / 16) % 2 == 0 { 10.0 } else { 200.0 }).collect();
+/// let img = GrayImage::new(64, 64, px).unwrap();
+/// let cfg = EdgeConfig::default();
+/// let gradient = SmoothedGradient::new(&img, cfg.sigma_px);
+/// assert_eq!(blur_sigma_px_of(&gradient), blur_sigma_px(&img));
+/// assert_eq!(edge_samples_of(gradient, &cfg).unwrap(), edge_samples(&img, &cfg).unwrap());
+/// ```
+pub struct SmoothedGradient<'a> {
+    img: &'a GrayImage,
+    sigma_px: f32,
     gx: Plane,
     gy: Plane,
-    /// Squared magnitude everywhere.
     m2: Plane,
+}
+
+impl<'a> SmoothedGradient<'a> {
+    /// The gradient of `img` smoothed by a Gaussian of σ `sigma_px`.
+    ///
+    /// # Runtime
+    /// O(w·h·σ): one separable blur and one pass.
+    pub fn new(img: &'a GrayImage, sigma_px: f32) -> Self {
+        Self::read(img, sigma_px, true)
+    }
+
+    /// The squared magnitude alone, its components left empty: for a reading that needs no
+    /// direction (the blur estimate's wider smoothing), never for edges.
+    pub(crate) fn magnitude_only(img: &'a GrayImage, sigma_px: f32) -> Self {
+        Self::read(img, sigma_px, false)
+    }
+
+    fn read(img: &'a GrayImage, sigma_px: f32, components: bool) -> Self {
+        let (w, h) = (img.width() as usize, img.height() as usize);
+        let n = if components { w * h } else { 0 };
+        let (mut gx, mut gy, mut m2) = (Plane::empty(n), Plane::empty(n), Plane::empty(w * h));
+        let zeros = |plane: &mut Plane, n: usize| plane.extend(std::iter::repeat_n(0.0, n));
+        let border = |gx: &mut Plane, gy: &mut Plane, m2: &mut Plane, n: usize| {
+            if components {
+                zeros(gx, n);
+                zeros(gy, n);
+            }
+            zeros(m2, n);
+        };
+        if w >= 3 && h >= 3 {
+            let smooth = separable_blur(img.pixels(), w, h, &gaussian_kernel(sigma_px));
+            // Every value appended in order, the border's zeros too (no plane zeroed first), and
+            // each row's from slices of the rows above, at and below, so that the loops vectorise.
+            border(&mut gx, &mut gy, &mut m2, w + 1);
+            for y in 1..h - 1 {
+                let (up, row, down) =
+                    (&smooth[(y - 1) * w..y * w], &smooth[y * w..(y + 1) * w], &smooth[(y + 1) * w..(y + 2) * w]);
+                let across = row[2..].iter().zip(row).map(|(&after, &before)| after - before);
+                let down_minus_up = down[1..w - 1].iter().zip(&up[1..w - 1]).map(|(&d, &u)| d - u);
+                if components {
+                    let start = gx.len();
+                    gx.extend(across);
+                    gy.extend(down_minus_up);
+                    m2.extend(gx[start..].iter().zip(&gy[start..]).map(|(&x, &y)| x * x + y * y));
+                } else {
+                    m2.extend(across.zip(down_minus_up).map(|(x, y)| x * x + y * y));
+                }
+                // The last pixel of this row and the first of the next.
+                border(&mut gx, &mut gy, &mut m2, 2);
+            }
+            border(&mut gx, &mut gy, &mut m2, w - 1);
+        } else {
+            border(&mut gx, &mut gy, &mut m2, w * h);
+        }
+        Self { img, sigma_px, gx, gy, m2 }
+    }
+
+    /// The smoothing's σ, px.
+    pub fn sigma_px(&self) -> f32 {
+        self.sigma_px
+    }
+
+    /// The image it is the gradient of.
+    pub fn image(&self) -> &'a GrayImage {
+        self.img
+    }
+
+    /// The squared gradient magnitude, row by row.
+    pub(crate) fn magnitude2(&self) -> &[f32] {
+        &self.m2
+    }
+}
+
+/// The gradient of an image smoothed by a Gaussian ([`SmoothedGradient`]), and where it is a
+/// ridge across the edge (its squared magnitude at least that of both neighbours along the
+/// gradient, to the nearest of four directions): edges one pixel wide. Zero elsewhere and within
+/// two pixels of the border.
+struct Ridges<'a> {
+    width: usize,
+    gradient: SmoothedGradient<'a>,
     /// Squared magnitude on the ridges, zero elsewhere.
     ridge2: Plane,
 }
@@ -96,64 +186,73 @@ struct Ridges {
 /// chain of four-way branches mispredicts at most of them.
 #[inline]
 fn step_across(gx: f32, gy: f32) -> (isize, isize) {
+    let (along_x, along_y, same_sign) = step_kind(gx, gy);
+    let diagonal = !along_x & !along_y;
+    // +1 where the diagonal runs down and to the right (gx, gy of one sign), else −1.
+    let diagonal_sign = 2 * (same_sign as isize) - 1;
+    (along_x as isize + diagonal as isize * diagonal_sign, !along_x as isize)
+}
+
+/// `a` when `c`, else `b`, by a mask on their bits: no branch, and a loop of them vectorises.
+#[inline]
+fn pick(c: bool, a: f32, b: f32) -> f32 {
+    let mask = 0u32.wrapping_sub(c as u32);
+    f32::from_bits((a.to_bits() & mask) | (b.to_bits() & !mask))
+}
+
+/// Which of [`step_across`]'s steps a gradient `(gx, gy)` takes: along x, along y, or (neither)
+/// the diagonal down and to the right when `gx` and `gy` have one sign, else the other.
+#[inline]
+fn step_kind(gx: f32, gy: f32) -> (bool, bool, bool) {
     // tan 22.5°: beyond it on either side of an axis, the gradient is nearer a diagonal.
     const TAN_22_5: f32 = 0.414_213_56;
     let (ax, ay) = (gx.abs(), gy.abs());
     let along_x = ay <= TAN_22_5 * ax;
     let along_y = !along_x & (ax <= TAN_22_5 * ay);
-    let diagonal = !along_x & !along_y;
-    // +1 where the diagonal runs down and to the right (gx, gy of one sign), else −1.
-    let diagonal_sign = 2 * (((gx > 0.0) == (gy > 0.0)) as isize) - 1;
-    (along_x as isize + diagonal as isize * diagonal_sign, !along_x as isize)
+    (along_x, along_y, (gx > 0.0) == (gy > 0.0))
 }
 
-impl Ridges {
-    fn new(img: &GrayImage, sigma: f32) -> Self {
-        let (w, h) = (img.width() as usize, img.height() as usize);
-        let smooth = separable_blur(img.pixels(), w, h, &gaussian_kernel(sigma));
-        let mut gx = Plane::zeroed(w * h);
-        let mut gy = Plane::zeroed(w * h);
-        let mut m2 = Plane::zeroed(w * h);
-        // Row by row over slices of the rows above, at and below, so that the loops vectorise.
-        for y in (1..h.saturating_sub(1)).filter(|_| w >= 3) {
-            let (up, row, down) = (&smooth[(y - 1) * w..y * w], &smooth[y * w..(y + 1) * w], &smooth[(y + 1) * w..]);
-            let span = y * w + 1..(y + 1) * w - 1;
-            let (gxr, gyr, mr) = (&mut gx[span.clone()], &mut gy[span.clone()], &mut m2[span]);
-            for (x, ((gx, gy), m)) in gxr.iter_mut().zip(gyr.iter_mut()).zip(mr.iter_mut()).enumerate() {
-                *gx = row[x + 2] - row[x];
-                *gy = down[x + 1] - up[x + 1];
-                *m = *gx * *gx + *gy * *gy;
-            }
-        }
+impl<'a> Ridges<'a> {
+    fn new(gradient: SmoothedGradient<'a>) -> Self {
+        let (w, h) = (gradient.img.width() as usize, gradient.img.height() as usize);
+        let (gx, gy, m2) = (&gradient.gx, &gradient.gy, &gradient.m2);
         let mut ridge2 = Plane::zeroed(w * h);
         for y in (2..h.saturating_sub(2)).filter(|_| w >= 5) {
-            // The rows above, at and below; pixel x of this row is `w + x` in it.
-            let rows = &m2[(y - 1) * w..(y + 2) * w];
-            let (gxr, gyr) = (&gx[y * w..(y + 1) * w], &gy[y * w..(y + 1) * w]);
-            let out = &mut ridge2[y * w..(y + 1) * w];
-            for x in 2..w - 2 {
-                // The neighbours before and after along the step across the edge: in this row
-                // when the step runs along it, else in the rows above and below.
-                let (sx, sy) = step_across(gxr[x], gyr[x]);
-                let step = sy * w as isize + sx;
-                let at = (w + x) as isize;
-                let (before, after) = (rows[(at - step) as usize], rows[(at + step) as usize]);
-                let m = rows[w + x];
+            // Pixels 2 .. w − 2 of this row, and their neighbours in it and in the rows above
+            // and below, as slices of one length, so that the loop runs without a bounds check
+            // and vectorises: each pixel takes its neighbours before and after along
+            // [`step_across`]'s step by selects, not by an index.
+            let n = w - 4;
+            let line = |r: usize, dx: usize| &m2[r * w + 1 + dx..r * w + 1 + dx + n];
+            let (ul, uc, ur) = (line(y - 1, 0), line(y - 1, 1), line(y - 1, 2));
+            let (cl, cc, cr) = (line(y, 0), line(y, 1), line(y, 2));
+            let (dl, dc, dr) = (line(y + 1, 0), line(y + 1, 1), line(y + 1, 2));
+            let (gxr, gyr) = (&gx[y * w + 2..y * w + 2 + n], &gy[y * w + 2..y * w + 2 + n]);
+            let out = &mut ridge2[y * w + 2..y * w + 2 + n];
+            for i in 0..n {
+                let (along_x, along_y, same_sign) = step_kind(gxr[i], gyr[i]);
+                // Steps (1, 0), (0, 1), (1, 1) and (−1, 1): before is the pixel at −step, after
+                // the one at +step. Every neighbour is read, and picked by masks: over noise the
+                // step is a coin toss from pixel to pixel, and a branch would mispredict.
+                let before = pick(along_x, cl[i], pick(along_y, uc[i], pick(same_sign, ul[i], ur[i])));
+                let after = pick(along_x, cr[i], pick(along_y, dc[i], pick(same_sign, dr[i], dl[i])));
+                let m = cc[i];
                 let ridge = (m > 0.0) & (m >= before) & (m > after);
-                out[x] = if ridge { m } else { 0.0 };
+                out[i] = if ridge { m } else { 0.0 };
             }
         }
-        Self { width: w, gx, gy, m2, ridge2 }
+        Self { width: w, gradient, ridge2 }
     }
 
     /// Where the edge through ridge pixel `i` crosses the line to its neighbours across it, px:
     /// the peak of the parabola through the three gradient magnitudes (within half a step).
     fn point(&self, i: usize) -> [f32; 2] {
         let w = self.width;
-        let (sx, sy) = step_across(self.gx[i], self.gy[i]);
+        let g = &self.gradient;
+        let (sx, sy) = step_across(g.gx[i], g.gy[i]);
         let (x, y) = ((i % w) as f32, (i / w) as f32);
         let step = sy * w as isize + sx;
-        let at = |k: isize| self.m2[(i as isize + k) as usize].sqrt();
+        let at = |k: isize| g.m2[(i as isize + k) as usize].sqrt();
         let (lo, mid, hi) = (at(-step), at(0), at(step));
         let curvature = lo - 2.0 * mid + hi;
         let t = if curvature < 0.0 { (0.5 * (lo - hi) / curvature).clamp(-0.5, 0.5) } else { 0.0 };
@@ -162,7 +261,7 @@ impl Ridges {
 
     /// The gradient's direction modulo 180° at pixel `i`, radians in `[0, π)`.
     fn orientation(&self, i: usize) -> f32 {
-        self.gy[i].atan2(self.gx[i]).rem_euclid(std::f32::consts::PI)
+        self.gradient.gy[i].atan2(self.gradient.gx[i]).rem_euclid(std::f32::consts::PI)
     }
 
     /// The squared magnitude an edge must reach: `relative_threshold`² of the 98th percentile
@@ -198,8 +297,8 @@ impl Ridges {
         for (i, &m) in self.ridge2.iter().enumerate().filter(|(_, &m)| m > 0.0) {
             blocks[(i / w) / b * bw + (i % w) / b].push(m);
         }
-        let floor =
-            (LOCAL_FLOOR * LOCAL_FLOOR * self.threshold2(cfg)).max(NOISE_FLOOR * NOISE_FLOOR * flat_level(&self.m2));
+        let floor = (LOCAL_FLOOR * LOCAL_FLOOR * self.threshold2(cfg))
+            .max(NOISE_FLOOR * NOISE_FLOOR * flat_level(&self.gradient.m2));
         let mut t = vec![f32::INFINITY; bw * bh];
         let (ww, wh) = (LOCAL_WINDOW_BLOCKS.min(bw), LOCAL_WINDOW_BLOCKS.min(bh));
         let mut window = Vec::new();
@@ -270,11 +369,21 @@ impl LocalThreshold {
 /// ```
 pub fn edge_samples(img: &GrayImage, cfg: &EdgeConfig) -> Result<Vec<EdgeSample>, FeatureError> {
     cfg.validate()?;
-    let (w, h) = (img.width() as usize, img.height() as usize);
+    edge_samples_of(SmoothedGradient::new(img, cfg.sigma_px), cfg)
+}
+
+/// [`edge_samples`] of the image whose smoothed gradient is `gradient` (which must be smoothed
+/// by `cfg.sigma_px`: else an `InvalidConfig` error naming `edges.sigma_px`).
+pub fn edge_samples_of(gradient: SmoothedGradient<'_>, cfg: &EdgeConfig) -> Result<Vec<EdgeSample>, FeatureError> {
+    cfg.validate()?;
+    if gradient.sigma_px != cfg.sigma_px {
+        return Err(FeatureError::InvalidConfig { field: "edges.sigma_px", value: gradient.sigma_px as f64 });
+    }
+    let (w, h) = (gradient.img.width() as usize, gradient.img.height() as usize);
     if w < 3 || h < 3 {
         return Ok(Vec::new());
     }
-    let ridges = Ridges::new(img, cfg.sigma_px);
+    let ridges = Ridges::new(gradient);
     let t = ridges.threshold2(cfg);
     let cell = cfg.cell_px as usize;
     let mut out = Vec::new();
@@ -436,7 +545,7 @@ impl EdgeRaster {
         if w < 3 || h < 3 {
             return Ok(());
         }
-        let ridges = Ridges::new(tile, cfg.sigma_px);
+        let ridges = Ridges::new(SmoothedGradient::new(tile, cfg.sigma_px));
         let t = ridges.local_threshold2(cfg);
         let c = RASTER_CELL_PX as i64;
         // This tile's strongest edge pixel per line cell, among those it holds deep enough.
@@ -609,6 +718,20 @@ mod tests {
             })
             .collect();
         GrayImage::new(side, side, px).unwrap()
+    }
+
+    #[test]
+    fn samples_of_a_gradient_of_another_smoothing_are_refused() {
+        let img = square(64, 20.0, 200.0);
+        let cfg = EdgeConfig::default();
+        let got = edge_samples_of(SmoothedGradient::new(&img, 2.0), &cfg);
+        assert!(matches!(got, Err(FeatureError::InvalidConfig { field: "edges.sigma_px", .. })), "{got:?}");
+        let same = edge_samples_of(SmoothedGradient::new(&img, cfg.sigma_px), &cfg).unwrap();
+        assert!(!same.is_empty());
+        assert_eq!(same, edge_samples(&img, &cfg).unwrap());
+        // Images too small for an edge, whatever reads them.
+        let tiny = GrayImage::new(2, 9, vec![3.0; 18]).unwrap();
+        assert_eq!(edge_samples_of(SmoothedGradient::new(&tiny, 1.0), &cfg).unwrap(), Vec::new());
     }
 
     #[test]

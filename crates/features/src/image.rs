@@ -100,10 +100,11 @@ pub(crate) fn gaussian_kernel(sigma: f32) -> Vec<f32> {
     k
 }
 
-/// Pixels summed side by side in the blur's inner loop: four AVX vectors, so that each tap's
-/// multiply-adds run while the previous tap's are still in flight.
-const BLUR_LANES: usize = 32;
-
+/// Pixels summed side by side in the blur's inner loop: eight AVX vectors, so that each tap's
+/// multiply-adds run while the previous tap's are still in flight, and each tap's bounds check
+/// serves 64 pixels. What is left of a row goes 32 ([`BLUR_TAIL_LANES`]) at a time, then one by one.
+const BLUR_LANES: usize = 64;
+const BLUR_TAIL_LANES: usize = 32;
 /// Convolves a `w × h` plane with `kernel` along x then y, clamping at the borders.
 ///
 /// Each pixel sums its taps in kernel order from 0 (so the result is the same, bit for bit, however
@@ -140,20 +141,10 @@ pub(crate) fn separable_blur(src: &[f32], w: usize, h: usize, kernel: &[f32]) ->
 }
 
 /// Appends `n` values to `out`, `Σ_k kernel[k] · src[starts[k] + x]` for x in `0..n`, summed in
-/// k order from 0, [`BLUR_LANES`] pixels at a time.
+/// k order from 0: [`BLUR_LANES`] pixels at a time, then [`BLUR_TAIL_LANES`], then one by one.
 fn convolve_lanes(out: &mut Plane, n: usize, kernel: &[f32], src: &[f32], starts: &[usize]) {
-    let mut x0 = 0;
-    while x0 + BLUR_LANES <= n {
-        let mut acc = [0f32; BLUR_LANES];
-        for (&kv, &start) in kernel.iter().zip(starts) {
-            let lane: &[f32; BLUR_LANES] = src[start + x0..start + x0 + BLUR_LANES].try_into().expect("a whole chunk");
-            for (a, &v) in acc.iter_mut().zip(lane) {
-                *a += kv * v;
-            }
-        }
-        out.extend_from_slice(&acc);
-        x0 += BLUR_LANES;
-    }
+    let mut x0 = convolve_chunks::<BLUR_LANES>(out, 0, n, kernel, src, starts);
+    x0 = convolve_chunks::<BLUR_TAIL_LANES>(out, x0, n, kernel, src, starts);
     out.extend((x0..n).map(|x| {
         let mut acc = 0f32;
         for (&kv, &start) in kernel.iter().zip(starts) {
@@ -161,6 +152,31 @@ fn convolve_lanes(out: &mut Plane, n: usize, kernel: &[f32], src: &[f32], starts
         }
         acc
     }));
+}
+
+/// [`convolve_lanes`] from pixel `x0` on, `L` pixels at a time while `L` are left; returns where
+/// it stopped.
+#[inline]
+fn convolve_chunks<const L: usize>(
+    out: &mut Plane,
+    mut x0: usize,
+    n: usize,
+    kernel: &[f32],
+    src: &[f32],
+    starts: &[usize],
+) -> usize {
+    while x0 + L <= n {
+        let mut acc = [0f32; L];
+        for (&kv, &start) in kernel.iter().zip(starts) {
+            let lane: &[f32; L] = src[start + x0..start + x0 + L].try_into().expect("a whole chunk");
+            for (a, &v) in acc.iter_mut().zip(lane) {
+                *a += kv * v;
+            }
+        }
+        out.extend_from_slice(&acc);
+        x0 += L;
+    }
+    x0
 }
 
 /// What flat areas show of `values` (a gradient energy or magnitude per pixel): its 20th

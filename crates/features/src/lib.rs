@@ -27,11 +27,11 @@ mod image;
 mod plane;
 mod tiled;
 
-pub use blur::{blur_sigma_px, deconvolve, gaussian_blur};
+pub use blur::{blur_sigma_px, blur_sigma_px_of, deconvolve, gaussian_blur};
 pub use detect::{detect_corners, wrap_quarter, Corner, DetectorConfig};
 pub use edges::{
-    accepted_bins, accepted_bins_at, bin_position, edge_samples, EdgeConfig, EdgeLine, EdgeRaster, EdgeSample,
-    LINE_CELL_PX, ORIENTATION_BINS, RASTER_CELL_PX,
+    accepted_bins, accepted_bins_at, bin_position, edge_samples, edge_samples_of, EdgeConfig, EdgeLine, EdgeRaster,
+    EdgeSample, SmoothedGradient, LINE_CELL_PX, ORIENTATION_BINS, RASTER_CELL_PX,
 };
 pub use image::GrayImage;
 pub use tiled::detect_corners_tiled;

@@ -439,6 +439,32 @@ fn correspond(
     out
 }
 
+/// How many of `pairs` (map point, eye point) `map_to_eye` brings within √`tol2` of each other,
+/// when more than `to_beat`; `None` as soon as the matches left could no longer make it so.
+/// Counted in blocks, whose sums vectorise, with the bound checked between blocks.
+fn inliers_beating(
+    pairs: &[([f64; 2], [f64; 2])],
+    map_to_eye: &Similarity,
+    tol2: f64,
+    to_beat: usize,
+) -> Option<usize> {
+    const BLOCK: usize = 16;
+    let mut n = 0;
+    for (i, block) in pairs.chunks(BLOCK).enumerate() {
+        n += block
+            .iter()
+            .filter(|&&(m, e)| {
+                let q = map_to_eye.apply(m);
+                (q[0] - e[0]).powi(2) + (q[1] - e[1]).powi(2) <= tol2
+            })
+            .count();
+        if n + pairs.len().saturating_sub((i + 1) * BLOCK) <= to_beat {
+            return None;
+        }
+    }
+    (n > to_beat).then_some(n)
+}
+
 /// The match tolerance of refine round `round` of `rounds`, eye px: from the search tolerance
 /// down to the inlier tolerance in equal steps (the inlier tolerance alone for one round).
 fn refine_tolerance(cfg: &VerifyConfig, round: usize, rounds: usize) -> f64 {
@@ -486,19 +512,16 @@ pub fn verify(
     // RANSAC: the model is the similarity map → eye of two sampled matches.
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let tol2 = cfg.inlier_tolerance_px.powi(2);
-    let count = |t: &Similarity| {
-        matches
-            .iter()
-            .filter(|&&(ei, mi, _)| {
-                let q = t.apply(map[mi as usize]);
-                let e = eye.points[ei as usize];
-                (q[0] - e[0]).powi(2) + (q[1] - e[1]).powi(2) <= tol2
-            })
-            .count()
-    };
+    // The matches' points side by side, read in order by every model's count.
+    let pairs: Vec<([f64; 2], [f64; 2])> =
+        matches.iter().map(|&(ei, mi, _)| (map[mi as usize], eye.points[ei as usize])).collect();
     let mut best = to_eye;
-    let mut best_n = count(&to_eye);
+    let mut best_n = inliers_beating(&pairs, &to_eye, tol2, 0).unwrap_or(0);
     for _ in 0..cfg.ransac_iterations {
+        if best_n == pairs.len() {
+            // Every match explained: no model can do better, and the generator is this call's.
+            break;
+        }
         let i = rng.random_range(0..matches.len());
         let j = rng.random_range(0..matches.len());
         if i == j {
@@ -517,8 +540,7 @@ pub fn verify(
         if (t.scale() / to_eye.scale() - 1.0).abs() > 0.05 {
             continue;
         }
-        let n = count(&t);
-        if n > best_n {
+        if let Some(n) = inliers_beating(&pairs, &t, tol2, best_n) {
             best_n = n;
             best = t;
         }
@@ -693,6 +715,40 @@ mod tests {
     fn lcg_points(n: usize, seed: u64, side: f64) -> Vec<[f64; 2]> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         (0..n).map(|_| [rng.random_range(0.0..side), rng.random_range(0.0..side)]).collect()
+    }
+
+    #[test]
+    fn ransac_counts_stop_only_when_they_cannot_win() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let tol2 = 1.0;
+        for n in [0usize, 1, 15, 16, 17, 40, 100] {
+            // Pairs that a pose near the identity brings within the tolerance about half the time.
+            let pairs: Vec<([f64; 2], [f64; 2])> = (0..n)
+                .map(|_| {
+                    let m = [rng.random_range(0.0..200.0), rng.random_range(0.0..200.0)];
+                    (m, [m[0] + rng.random_range(-1.4..1.4), m[1] + rng.random_range(-1.4..1.4)])
+                })
+                .collect();
+            for _ in 0..20 {
+                let t = Similarity {
+                    a: 1.0 + rng.random_range(-0.003..0.003),
+                    b: rng.random_range(-0.003..0.003),
+                    tx: rng.random_range(-0.5..0.5),
+                    ty: rng.random_range(-0.5..0.5),
+                };
+                let count = pairs
+                    .iter()
+                    .filter(|&&(m, e)| {
+                        let q = t.apply(m);
+                        (q[0] - e[0]).powi(2) + (q[1] - e[1]).powi(2) <= tol2
+                    })
+                    .count();
+                for to_beat in [0, count.saturating_sub(1), count, count + 1, n] {
+                    let got = inliers_beating(&pairs, &t, tol2, to_beat);
+                    assert_eq!(got, (count > to_beat).then_some(count), "n {n}, count {count}, to beat {to_beat}");
+                }
+            }
+        }
     }
 
     #[test]

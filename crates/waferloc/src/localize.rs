@@ -2,7 +2,8 @@
 
 use serde::{Deserialize, Serialize};
 use waferloc_features::{
-    blur_sigma_px, deconvolve, detect_corners, edge_samples, Corner, DetectorConfig, EdgeConfig, EdgeRaster, GrayImage,
+    blur_sigma_px, blur_sigma_px_of, deconvolve, detect_corners, edge_samples, edge_samples_of, Corner, DetectorConfig,
+    EdgeConfig, EdgeRaster, GrayImage, SmoothedGradient,
 };
 use waferloc_hash::{select_bases, Vote, VoteConfig, VoteStats};
 use waferloc_quadtree::Region;
@@ -629,9 +630,14 @@ impl<'m> Localizer<'m> {
     /// assert!(localizer.sharpened(&gaussian_blur(&sharp, 1.5)).is_some());
     /// ```
     pub fn sharpened(&self, eye: &GrayImage) -> Option<GrayImage> {
+        self.sharpened_by(eye, || blur_sigma_px(eye))
+    }
+
+    /// [`Localizer::sharpened`], with the eye-point's blur estimated by `blur` when it is asked.
+    fn sharpened_by(&self, eye: &GrayImage, blur: impl FnOnce() -> Option<f32>) -> Option<GrayImage> {
         self.config
             .eye_sharpening
-            .and_then(|s| Some((s, blur_sigma_px(eye)?)))
+            .and_then(|s| Some((s, blur()?)))
             .filter(|&(s, blur)| blur as f64 >= s.min_blur_px)
             .map(|(s, blur)| deconvolve(eye, blur.min(MAX_SHARPENED_BLUR_PX) * s.psf_scale as f32, s.iterations))
     }
@@ -664,7 +670,11 @@ impl<'m> Localizer<'m> {
         let cfg = &self.config;
         let k_max = cfg.max_bases;
         let field = (eye.width(), eye.height());
-        let sharpened = self.sharpened(eye);
+        // The raw view's smoothed gradient: its blur estimate reads it, and its edge samples
+        // when it is not sharpened.
+        let raw = (cfg.eye_sharpening.is_some() || self.map.edges().is_some())
+            .then(|| SmoothedGradient::new(eye, cfg.edges.sigma_px));
+        let sharpened = self.sharpened_by(eye, || raw.as_ref().and_then(blur_sigma_px_of));
         let eye = sharpened.as_ref().unwrap_or(eye);
         let corners = self.eye_corners(eye)?;
         let mut trace = Trace {
@@ -695,7 +705,11 @@ impl<'m> Localizer<'m> {
         let l_corners: Vec<bool> = corners.iter().map(|c| self.map.index().config().basis_corner(c, 0.0)).collect();
         let edges = match self.map.edges() {
             Some(raster) => {
-                Some((raster, EyeEdges::new(&edge_samples(eye, &cfg.edges)?))).filter(|(_, e)| !e.is_empty())
+                let samples = match raw.filter(|_| sharpened.is_none()) {
+                    Some(gradient) => edge_samples_of(gradient, &cfg.edges)?,
+                    None => edge_samples(eye, &cfg.edges)?,
+                };
+                Some((raster, EyeEdges::new(&samples))).filter(|(_, e)| !e.is_empty())
             }
             None => None,
         };
