@@ -104,7 +104,9 @@ pub(crate) fn gaussian_kernel(sigma: f32) -> Vec<f32> {
 /// multiply-adds run while the previous tap's are still in flight, and each tap's bounds check
 /// serves 64 pixels. What is left of a row goes 32 ([`BLUR_TAIL_LANES`]) at a time, then one by one.
 const BLUR_LANES: usize = 64;
+/// Pixels summed side by side where fewer than [`BLUR_LANES`] are left of a row.
 const BLUR_TAIL_LANES: usize = 32;
+
 /// Convolves a `w × h` plane with `kernel` along x then y, clamping at the borders.
 ///
 /// Each pixel sums its taps in kernel order from 0 (so the result is the same, bit for bit, however
