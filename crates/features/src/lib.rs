@@ -10,7 +10,9 @@
 //! Data flow: [`GrayImage`] (u8, u16 or f32 grey levels) → [`detect_corners`] → `Vec<Corner>`.
 //! Large maps go through [`detect_corners_tiled`], which reads them tile by tile.
 //! Edges are the second kind of evidence ([`edge_samples`] of an eye-point, a map's
-//! [`EdgeRaster`]): dense where corners are few, and as polarity-free.
+//! [`EdgeRaster`]): dense where corners are few, and as polarity-free. An eye-point's blur
+//! estimate and its edge samples read the same smoothed gradient ([`SmoothedGradient`], through
+//! [`blur_sigma_px_of`] and [`edge_samples_of`]), so that it is computed once.
 //!
 //! Invariants:
 //! - Pixel centres are at integer coordinates, x right, y down (BRIEF §3).
