@@ -296,17 +296,14 @@ fn refine(f: &Fields, x: usize, y: usize, strength: f32, around: [f32; 2], cfg: 
         s2: 2.0 * (cfg.integration_sigma_px * 1.5).powi(2),
     };
     let (mut cx, mut cy) = (x as f32, y as f32);
-    let passes = if cfg.subpixel { 2 } else { 1 };
     // The arms of the last window read (centred where the pass began), summed with its tensor
-    // when that pass is the last there can be, else read again.
+    // when that pass is the last there can be, else read again. Without sub-pixel refinement
+    // the window is the peak's.
     let mut arms = None;
     let mut last_centre = (cx, cy);
-    for pass in 0..passes {
+    for pass in (0..SUBPIXEL_PASSES).filter(|_| cfg.subpixel) {
         last_centre = (cx, cy);
-        if !cfg.subpixel {
-            break;
-        }
-        let ([a, b, c, bx, by], pass_arms) = window.tensor(f, cx, cy, pass == passes - 1);
+        let ([a, b, c, bx, by], pass_arms) = window.tensor(f, cx, cy, pass == SUBPIXEL_PASSES - 1);
         arms = pass_arms;
         let det = a * c - b * b;
         let tr = a + c;
@@ -336,6 +333,9 @@ fn refine(f: &Fields, x: usize, y: usize, strength: f32, around: [f32; 2], cfg: 
     let bisector = if pull > 0.25 { arms.1.atan2(arms.0) } else { f32::NAN };
     Corner { x: cx, y: cy, strength, orientation: wrap_quarter(orientation), bisector }
 }
+
+/// Rounds of Förstner's refinement, each re-centring the window on the last estimate.
+const SUBPIXEL_PASSES: usize = 2;
 
 /// The Gaussian window of [`refine`]: radius `rad` px about the pixel nearest its centre, weight
 /// `exp(−d² / s2)`. Each sum below visits its pixels in the same order (row by row, those inside

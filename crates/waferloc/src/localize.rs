@@ -670,11 +670,13 @@ impl<'m> Localizer<'m> {
         let cfg = &self.config;
         let k_max = cfg.max_bases;
         let field = (eye.width(), eye.height());
-        // The raw view's smoothed gradient: its blur estimate reads it, and its edge samples
-        // when it is not sharpened.
-        let raw = (cfg.eye_sharpening.is_some() || self.map.edges().is_some())
-            .then(|| SmoothedGradient::new(eye, cfg.edges.sigma_px));
-        let sharpened = self.sharpened_by(eye, || raw.as_ref().and_then(blur_sigma_px_of));
+        // The raw view's smoothed gradient, where its edges may be read (the map has edges):
+        // its blur estimate reads it too, and its edge samples when it is not sharpened.
+        let raw = self.map.edges().is_some().then(|| SmoothedGradient::new(eye, cfg.edges.sigma_px));
+        let sharpened = self.sharpened_by(eye, || match &raw {
+            Some(gradient) => blur_sigma_px_of(gradient),
+            None => blur_sigma_px(eye),
+        });
         let eye = sharpened.as_ref().unwrap_or(eye);
         let corners = self.eye_corners(eye)?;
         let mut trace = Trace {
