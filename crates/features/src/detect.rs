@@ -150,23 +150,18 @@ fn fields(img: &GrayImage, cfg: &DetectorConfig) -> Fields {
     let (w, h) = (img.width() as usize, img.height() as usize);
     let smooth = separable_blur(img.pixels(), w, h, &gaussian_kernel(cfg.derivative_sigma_px));
     // Central differences, one-sided at the borders (the neighbour outside clamped to the
-    // pixel itself): row by row over slices, so that the loops vectorise.
-    let mut gx = Plane::zeroed(w * h);
-    let mut gy = Plane::zeroed(w * h);
+    // pixel itself): row by row over slices, so that the loops vectorise, every value appended in
+    // order (no plane zeroed first). `detect_corners` calls this for images of 3 px or more a
+    // side.
+    let (mut gx, mut gy) = (Plane::empty(w * h), Plane::empty(w * h));
     for y in 0..h {
         let (ym, yp) = (y.saturating_sub(1), (y + 1).min(h - 1));
         let (row, up, down) =
             (&smooth[y * w..(y + 1) * w], &smooth[ym * w..(ym + 1) * w], &smooth[yp * w..(yp + 1) * w]);
-        let gxr = &mut gx[y * w..(y + 1) * w];
-        for x in [0, w - 1] {
-            gxr[x] = (row[(x + 1).min(w - 1)] - row[x.saturating_sub(1)]) * 0.5;
-        }
-        for ((g, &after), &before) in gxr[1..w.max(2) - 1].iter_mut().zip(&row[2.min(w)..]).zip(row) {
-            *g = (after - before) * 0.5;
-        }
-        for ((g, &d), &u) in gy[y * w..(y + 1) * w].iter_mut().zip(down).zip(up) {
-            *g = (d - u) * 0.5;
-        }
+        gx.extend([(row[1] - row[0]) * 0.5]);
+        gx.extend(row[2..].iter().zip(row).map(|(&after, &before)| (after - before) * 0.5));
+        gx.extend([(row[w - 1] - row[w - 2]) * 0.5]);
+        gy.extend(down.iter().zip(up).map(|(&d, &u)| (d - u) * 0.5));
     }
     let kernel = gaussian_kernel(cfg.integration_sigma_px);
     let sxx = separable_blur(&gx.iter().map(|g| g * g).collect::<Plane>(), w, h, &kernel);
@@ -187,12 +182,28 @@ fn fields(img: &GrayImage, cfg: &DetectorConfig) -> Fields {
             lmin / (l + floor)
         })
         .collect();
-    let (mut c4, mut s4) = (Plane::zeroed(w * h), Plane::zeroed(w * h));
-    for (((c, s), &x), &y) in c4.iter_mut().zip(s4.iter_mut()).zip(gx.iter()).zip(gy.iter()) {
+    // Each plane collected on its own, the products computed for each: no two planes zeroed
+    // first to be written side by side.
+    let quad = |x: f32, y: f32| {
         let (re2, im2) = (x * x - y * y, 2.0 * x * y);
-        let n = (x * x + y * y).max(1e-20);
-        (*c, *s) = ((re2 * re2 - im2 * im2) / n, 2.0 * re2 * im2 / n);
-    }
+        (re2, im2, (x * x + y * y).max(1e-20))
+    };
+    let c4 = gx
+        .iter()
+        .zip(gy.iter())
+        .map(|(&x, &y)| {
+            let (re2, im2, n) = quad(x, y);
+            (re2 * re2 - im2 * im2) / n
+        })
+        .collect();
+    let s4 = gx
+        .iter()
+        .zip(gy.iter())
+        .map(|(&x, &y)| {
+            let (re2, im2, n) = quad(x, y);
+            2.0 * re2 * im2 / n
+        })
+        .collect();
     Fields { w, h, gx, gy, response, c4, s4 }
 }
 

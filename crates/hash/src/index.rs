@@ -753,7 +753,7 @@ impl HashIndex {
         stats.entries += ids.len() as u64;
         let mut tally = TALLY.with(|t| t.take());
         tally.prepare(self.bases.len());
-        tally.count_bins(&ids, &ends, &voter_ends);
+        tally.count_bins(&ids, &ends, &voter_ends, cfg.min_votes);
         let mut best: Vec<Vote> = Vec::new();
         tally.drain(|basis, votes| {
             if votes >= cfg.min_votes {
@@ -878,14 +878,16 @@ impl Tally {
     }
 
     /// Counts the votes of gathered bins: bin `n`'s ids are `ids[ends[n - 1]..ends[n]]`, and
-    /// the bins of voter `v` (0-based) end where `voter_ends[v]` says.
+    /// the bins of voter `v` (0-based) end where `voter_ends[v]` says. Bases counted bucket by
+    /// bucket are kept only with `min_votes` votes or more (on a large map most have one, and
+    /// [`Self::drain`] would hand them out only to be dropped).
     ///
     /// When the ids span more tally words than a core's L2 cache holds
     /// ([`Self::SPAN_IN_CACHE_BITS`]), they are first sorted into buckets of
     /// [`Self::BUCKET_BITS`], stably, and counted bucket by bucket: each id is then a cache hit
     /// where it would be a miss. Within a bucket the ids keep their
     /// order, so the voters still come in order and every count is what the one pass gives.
-    fn count_bins(&mut self, ids: &[u32], ends: &[u32], voter_ends: &[usize]) {
+    fn count_bins(&mut self, ids: &[u32], ends: &[u32], voter_ends: &[usize], min_votes: u32) {
         // Ids past the last bin's end belong to no bin.
         let ids = &ids[..ends.last().map_or(0, |&e| (e as usize).min(ids.len()))];
         let (lo, hi) = ids.iter().fold((u32::MAX, 0), |(lo, hi), &id| (lo.min(id), hi.max(id)));
@@ -940,7 +942,9 @@ impl Tally {
             for &place_voter in bucket {
                 let place = place_voter >> 16;
                 if let Some(m) = local.get_mut(place as usize).filter(|m| **m != 0) {
-                    self.counted.push((first + place, *m & 0xffff));
+                    if *m & 0xffff >= min_votes {
+                        self.counted.push((first + place, *m & 0xffff));
+                    }
                     *m = 0;
                 }
             }
@@ -969,7 +973,8 @@ impl Tally {
         }
     }
 
-    /// Hands each basis with a vote and its count to `f`, and clears the tally.
+    /// Hands each basis with a vote and its count to `f` (of those counted bucket by bucket,
+    /// only the ones [`Self::count_bins`] kept), and clears the tally.
     fn drain(&mut self, mut f: impl FnMut(u32, u32)) {
         for (id, votes) in self.counted.drain(..) {
             f(id, votes);
@@ -1121,8 +1126,8 @@ mod tests {
     }
 
     proptest::proptest! {
-        /// Bins whose ids span many buckets are counted bucket by bucket; the counts are those
-        /// of one pass over the bins in order.
+        /// Bins whose ids span many buckets are counted bucket by bucket; the counts of at least
+        /// `min_votes` are those of one pass over the bins in order.
         #[test]
         fn a_tally_counted_in_buckets_gives_the_counts_of_one_pass(
             bins in proptest::collection::vec(
@@ -1130,6 +1135,7 @@ mod tests {
                 0..60,
             ),
             voters in proptest::collection::vec(0usize..6, 0..60),
+            min_votes in 0u32..4,
         ) {
             let (mut ids, mut ends) = (Vec::new(), Vec::new());
             for b in &bins {
@@ -1141,13 +1147,13 @@ mod tests {
             voter_ends.push(bins.len());
             let drained = |tally: &mut Tally| {
                 let mut got = Vec::new();
-                tally.drain(|b, v| got.push((b, v)));
+                tally.drain(|b, v| if v >= min_votes { got.push((b, v)) });
                 got.sort_unstable();
                 got
             };
             let mut tally = Tally::default();
             tally.prepare(300_000);
-            tally.count_bins(&ids, &ends, &voter_ends);
+            tally.count_bins(&ids, &ends, &voter_ends, min_votes);
             let bucketed = drained(&mut tally);
             tally.for_each_voter_run(&ids, &ends, &voter_ends, |me, run, voter| me.count(run, voter));
             let one_pass = drained(&mut tally);

@@ -171,10 +171,12 @@ fn best_k(gaps: &[u32]) -> u32 {
     (guess.saturating_sub(1)..=(guess + 1).min(31)).min_by_key(|&k| cost(k)).unwrap_or(guess.min(31))
 }
 
-/// Where the ids of `range` lie in `run` (ascending): two binary searches.
+/// Where the ids of `range` lie in `run` (ascending): a binary search for the first, then a
+/// walk to the end of the span, which its callers copy or filter anyway. (A vote's span in a
+/// bin is a few ids of its class, where a second search took five or so unpredictable steps.)
 fn span_of(run: &[u32], range: std::ops::Range<u32>) -> std::ops::Range<usize> {
-    let (i, j) = (run.partition_point(|&id| id < range.start), run.partition_point(|&id| id < range.end));
-    i..j.max(i)
+    let i = run.partition_point(|&id| id < range.start);
+    i..i + run.get(i..).unwrap_or_default().iter().take_while(|&&id| id < range.end).count()
 }
 
 /// Keeps of `out[start..]` (ascending) the ids that lie in one of `ranges` (ascending, disjoint).

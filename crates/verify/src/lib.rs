@@ -348,9 +348,35 @@ fn ln_gamma(x: f64) -> f64 {
     0.5 * (2.0 * std::f64::consts::PI).ln() + (x + 0.5) * t.ln() - t + a.ln()
 }
 
+thread_local! {
+    /// Each thread's buffer of projected map points, lent by [`Projections::lend`].
+    static PROJECTIONS: std::cell::Cell<Vec<(u32, [f64; 2])>> = const { std::cell::Cell::new(Vec::new()) };
+}
+
+/// A thread's buffer for [`project`], lent to one verification and given back when dropped:
+/// kept from one verification to the next, it is filled with zeros only when it grows. (A
+/// buffer of its own for each verification was zero-filled some 50 times a query, about 2.5 %
+/// of its time: BENCHMARKS, "Projections into a buffer kept by the thread".) A verification
+/// that borrows while another holds the buffer gets an empty one.
+struct Projections(Vec<(u32, [f64; 2])>);
+
+impl Projections {
+    fn lend() -> Self {
+        Self(PROJECTIONS.with(std::cell::Cell::take))
+    }
+}
+
+impl Drop for Projections {
+    fn drop(&mut self) {
+        let buf = std::mem::take(&mut self.0);
+        // During the thread's own teardown there is nothing to give back to.
+        let _ = PROJECTIONS.try_with(|p| p.set(buf));
+    }
+}
+
 /// Map points (map px) projected into the eye frame by `to_eye`, kept when inside the field:
 /// written into `buf`, which keeps its length between calls (only ever growing to `map`'s), so
-/// that a verification's projections fill no buffer with zeros first.
+/// that projections fill no buffer with zeros first ([`Projections`]).
 fn project<'a>(
     map: &[[f64; 2]],
     to_eye: &Similarity,
@@ -415,8 +441,9 @@ fn correspond(
     shift: f64,
 ) -> Vec<(u32, u32, f64)> {
     let mut best: Vec<Option<(u32, f64)>> = vec![None; eye.points.len()];
-    // The eye features matched, in the order first matched: most poses tried match few of them.
-    let mut matched: Vec<u32> = Vec::new();
+    // The eye features matched, a bit each: read out in the features' order at the end, with no
+    // sort (a few words for a view's 150 features).
+    let mut matched = vec![0u64; eye.points.len().div_ceil(64)];
     // A feature farther than `tol + |shift|` cannot match: within that reach, the grid's cell
     // knows every candidate (the same nearest feature as the triangulation's, when it can match).
     let gated = tol + shift.abs() <= NEAR_PX;
@@ -426,16 +453,22 @@ fn correspond(
         if let Some((ei, _)) = nearest {
             let d = eye.residual(ei, q, shift);
             if d <= tol && best[ei].is_none_or(|(_, bd)| d < bd) && gate.agrees(eye, ei, mi) {
-                if best[ei].is_none() {
-                    matched.push(ei as u32);
-                }
+                matched[ei / 64] |= 1 << (ei % 64);
                 best[ei] = Some((mi, d));
             }
         }
     }
-    matched.sort_unstable();
-    let mut out = Vec::with_capacity(matched.len());
-    out.extend(matched.iter().filter_map(|&ei| best[ei as usize].map(|(mi, d)| (ei, mi, d))));
+    let mut out = Vec::with_capacity(matched.iter().map(|w| w.count_ones() as usize).sum());
+    for (k, &word) in matched.iter().enumerate() {
+        let mut bits = word;
+        while bits != 0 {
+            let ei = k * 64 + bits.trailing_zeros() as usize;
+            bits &= bits - 1;
+            if let Some((mi, d)) = best[ei] {
+                out.push((ei as u32, mi, d));
+            }
+        }
+    }
     out
 }
 
@@ -503,8 +536,8 @@ pub fn verify(
     };
     let to_eye = initial.inverse()?;
     // One buffer for every projection of this verification.
-    let mut buf = Vec::new();
-    let projected = project(map, &to_eye, field, cfg.border_px, &mut buf);
+    let mut buf = Projections::lend();
+    let projected = project(map, &to_eye, field, cfg.border_px, &mut buf.0);
     let matches = correspond(eye, projected, cfg.search_tolerance_px, &gate(&to_eye), 0.0);
     if matches.len() < cfg.min_inliers {
         return None;
@@ -555,7 +588,7 @@ pub fn verify(
     let rounds = cfg.refine_rounds.max(1);
     for round in 0..rounds {
         let to_eye = current.inverse()?;
-        let projected = project(map, &to_eye, field, cfg.border_px, &mut buf);
+        let projected = project(map, &to_eye, field, cfg.border_px, &mut buf.0);
         let inliers = correspond(eye, projected, refine_tolerance(cfg, round, rounds), &gate(&to_eye), 0.0);
         if inliers.len() < cfg.min_inliers {
             return None;
@@ -565,7 +598,7 @@ pub fn verify(
         current = Similarity::fit(&src, &dst)?;
     }
     let to_eye = current.inverse()?;
-    let projected = project(map, &to_eye, field, cfg.border_px, &mut buf);
+    let projected = project(map, &to_eye, field, cfg.border_px, &mut buf.0);
     let inliers = correspond(eye, projected, cfg.inlier_tolerance_px, &gate(&to_eye), 0.0);
     if inliers.len() < cfg.min_inliers {
         return None;
@@ -582,7 +615,7 @@ pub fn verify(
         Similarity::fit_with_shift(&src, &dst, &dirs, cfg.shift_ridge)
     };
     let (mut polished_to_eye, mut shift_px) = fit(&inliers).unwrap_or((to_eye, 0.0));
-    let projected_polished = project(map, &polished_to_eye, field, cfg.border_px, &mut buf);
+    let projected_polished = project(map, &polished_to_eye, field, cfg.border_px, &mut buf.0);
     let rematched = correspond(eye, projected_polished, cfg.inlier_tolerance_px, &gate(&polished_to_eye), shift_px);
     if rematched.len() >= inliers.len() {
         if let Some(refit) = fit(&rematched) {
@@ -593,7 +626,7 @@ pub fn verify(
     // corner that blur or a neighbouring edge has pulled aside still counts as a match, and in a
     // weak pose a few such corners weigh on the fit.
     if let Some(tol) = cfg.polish_tolerance_px.filter(|&t| t < cfg.inlier_tolerance_px) {
-        let projected_polished = project(map, &polished_to_eye, field, cfg.border_px, &mut buf);
+        let projected_polished = project(map, &polished_to_eye, field, cfg.border_px, &mut buf.0);
         let closest = correspond(eye, projected_polished, tol, &gate(&polished_to_eye), shift_px);
         if closest.len() >= cfg.min_inliers {
             if let Some(refit) = fit(&closest) {
@@ -639,8 +672,8 @@ pub fn explained(
         rotation: to_eye.angle(),
         tolerance: cfg.direction_tolerance_deg.to_radians(),
     };
-    let mut buf = Vec::new();
-    let projected = project(map.points, &to_eye, eye.field, cfg.border_px, &mut buf);
+    let mut buf = Projections::lend();
+    let projected = project(map.points, &to_eye, eye.field, cfg.border_px, &mut buf.0);
     for (ei, _, _) in correspond(eye, projected, tol, &gate, shift_px) {
         flags[ei as usize] = true;
     }
@@ -663,8 +696,8 @@ pub fn explained(
 /// ```
 pub fn holes(eye: &EyeFeatures, map_points: &[[f64; 2]], transform: &Similarity, border_px: f64) -> (usize, usize) {
     let Some(to_eye) = transform.inverse() else { return (0, 0) };
-    let mut buf = Vec::new();
-    let inside = project(map_points, &to_eye, eye.field, border_px, &mut buf);
+    let mut buf = Projections::lend();
+    let inside = project(map_points, &to_eye, eye.field, border_px, &mut buf.0);
     let holes = inside.iter().filter(|&&(_, q)| eye.nearest_within_reach(q).is_none()).count();
     (holes, inside.len())
 }
@@ -686,12 +719,12 @@ pub fn local_chance_rate(eye: &EyeFeatures, map: MapPoints, transform: &Similari
         tolerance: cfg.direction_tolerance_deg.to_radians(),
     };
     let (mut matched, mut tested) = (0usize, 0usize);
-    let mut buf = Vec::new();
+    let mut buf = Projections::lend();
     for radius in [4.0, 9.0, 16.0] {
         for k in 0..8 {
             let t = k as f64 * std::f64::consts::FRAC_PI_4 + radius * 0.1;
             let shifted = Similarity { tx: to_eye.tx + radius * t.cos(), ty: to_eye.ty + radius * t.sin(), ..to_eye };
-            let projected = project(map.points, &shifted, eye.field, cfg.border_px, &mut buf);
+            let projected = project(map.points, &shifted, eye.field, cfg.border_px, &mut buf.0);
             tested += projected.len();
             matched += correspond(eye, projected, cfg.inlier_tolerance_px, &gate, 0.0).len();
         }

@@ -250,17 +250,24 @@ impl WaferMap {
         let region = footprint(eye_to_map, field);
         let spans = self.tree.spans(&region);
         let most = spans.iter().map(|s| s.len()).sum();
-        let (mut points, mut dirs) = (vec![[0.0; 2]; most], vec![0.0; most]);
-        // Without a branch per point: a turned field's box holds many points outside it.
-        let mut n = 0;
+        let (mut points, mut dirs) = (Vec::with_capacity(most), Vec::with_capacity(most));
+        // Without a branch per point (a turned field's box holds many points outside it), and
+        // without zeroing the outputs first to write them by index (some 130 times a query):
+        // the points of each short chunk are kept in a buffer on the stack, then appended.
+        const CHUNK: usize = 64;
+        let mut kept = [([0.0; 2], 0.0); CHUNK];
         for s in spans {
-            for (&(p, _), &b) in self.tree.items()[s.clone()].iter().zip(&bisectors[s]) {
-                (points[n], dirs[n]) = (p, b as f64);
-                n += usize::from(region.contains(p));
+            let (items, bisectors) = (&self.tree.items()[s.clone()], &bisectors[s]);
+            for (items, bisectors) in items.chunks(CHUNK).zip(bisectors.chunks(CHUNK)) {
+                let mut n = 0;
+                for (&(p, _), &b) in items.iter().zip(bisectors) {
+                    kept[n] = (p, b as f64);
+                    n += usize::from(region.contains(p));
+                }
+                points.extend(kept[..n].iter().map(|k| k.0));
+                dirs.extend(kept[..n].iter().map(|k| k.1));
             }
         }
-        points.truncate(n);
-        dirs.truncate(n);
         (points, dirs)
     }
 
