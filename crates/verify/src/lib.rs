@@ -355,9 +355,9 @@ thread_local! {
 
 /// A thread's buffer for [`project`], lent to one verification and given back when dropped:
 /// kept from one verification to the next, it is filled with zeros only when it grows. (A
-/// buffer of its own for each verification was zero-filled some 50 times a query, about 2.5 %
-/// of its time: BENCHMARKS, "Projections into a buffer kept by the thread".) A verification
-/// that borrows while another holds the buffer gets an empty one.
+/// buffer of its own for each verification was zero-filled some 50 times a query: BENCHMARKS,
+/// "Zero-filled buffers and a sort that nothing needed".) A verification that borrows while
+/// another holds the buffer gets an empty one.
 struct Projections(Vec<(u32, [f64; 2])>);
 
 impl Projections {
