@@ -184,26 +184,8 @@ fn fields(img: &GrayImage, cfg: &DetectorConfig) -> Fields {
         .collect();
     // Each plane collected on its own, the products computed for each: no two planes zeroed
     // first to be written side by side.
-    let quad = |x: f32, y: f32| {
-        let (re2, im2) = (x * x - y * y, 2.0 * x * y);
-        (re2, im2, (x * x + y * y).max(1e-20))
-    };
-    let c4 = gx
-        .iter()
-        .zip(gy.iter())
-        .map(|(&x, &y)| {
-            let (re2, im2, n) = quad(x, y);
-            (re2 * re2 - im2 * im2) / n
-        })
-        .collect();
-    let s4 = gx
-        .iter()
-        .zip(gy.iter())
-        .map(|(&x, &y)| {
-            let (re2, im2, n) = quad(x, y);
-            2.0 * re2 * im2 / n
-        })
-        .collect();
+    let c4 = gx.iter().zip(gy.iter()).map(|(&x, &y)| fourfold(x, y)).map(|(c, _, n)| c / n).collect();
+    let s4 = gx.iter().zip(gy.iter()).map(|(&x, &y)| fourfold(x, y)).map(|(_, s, n)| s / n).collect();
     Fields { w, h, gx, gy, response, c4, s4 }
 }
 
@@ -414,10 +396,9 @@ impl Window {
     fn orientation(&self, f: &Fields, cx: f32, cy: f32) -> (f32, f32) {
         let mut orient = (0f32, 0f32);
         self.visit(f, cx, cy, |_, _, wt, gx, gy| {
-            let (re2, im2) = (gx * gx - gy * gy, 2.0 * gx * gy);
-            let n = (gx * gx + gy * gy).max(1e-20);
-            orient.0 += wt * (re2 * re2 - im2 * im2) / n;
-            orient.1 += wt * (2.0 * re2 * im2) / n;
+            let (c, s, n) = fourfold(gx, gy);
+            orient.0 += wt * c / n;
+            orient.1 += wt * s / n;
         });
         orient
     }
@@ -430,6 +411,15 @@ fn add_arms(arms: &mut Arms, ox: f32, oy: f32, wt: f32, gx: f32, gy: f32) {
     arms.0 += e * ox;
     arms.1 += e * oy;
     arms.2 += e;
+}
+
+/// A gradient `(gx, gy)` raised to the fourth power as a complex number, `|g|⁴·(cos 4φ, sin 4φ)`,
+/// with `|g|²` (at least 1e-20): divided, the grid orientation's e^{4iφ} weighted by |g|², which
+/// the detector's orientation planes and a corner's own orientation both sum.
+#[inline]
+fn fourfold(gx: f32, gy: f32) -> (f32, f32, f32) {
+    let (re2, im2) = (gx * gx - gy * gy, 2.0 * gx * gy);
+    (re2 * re2 - im2 * im2, 2.0 * re2 * im2, (gx * gx + gy * gy).max(1e-20))
 }
 
 /// Wraps an angle into `[-π/4, π/4)`.
