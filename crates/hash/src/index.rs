@@ -57,7 +57,10 @@ pub struct IndexConfig {
     pub bins_a: u32,
     /// Bins along θ (or v). Default 128.
     pub bins_b: u32,
-    /// Bins of the orientation key over 90°. Default 60.
+    /// Bins of the orientation key over 90°. Default 30 (3° each, so a vote's ±4° window reads 3
+    /// or 4 of them): against 60, a query on the standard map reads 43 % fewer bins and 12 % more
+    /// entries and takes × 0.96 the time, the 10,000-tile map's index is 5 % smaller and its
+    /// query no slower, with a hit or two more (`docs/BENCHMARKS.md`, "Coarser orientation bins").
     pub bins_phi: u32,
     /// Cell of the quadtree that orders the entries of each bin, px. Default 64.
     pub quadtree_cell_px: f64,
@@ -80,7 +83,7 @@ impl Default for IndexConfig {
             binning: Binning::Rehashed,
             bins_a: 14,
             bins_b: 128,
-            bins_phi: 60,
+            bins_phi: 30,
             quadtree_cell_px: 64.0,
             corner_classes: true,
         }
