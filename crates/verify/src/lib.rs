@@ -2,9 +2,9 @@
 //! and a test that controls false alarms (BRIEF §2.5; the paper's §2).
 //!
 //! Input: the eye-point's feature points ([`EyeFeatures`], held in a Delaunay triangulation whose
-//! Voronoi cells answer nearest-neighbour queries in O(log n), and in a grid of the features
-//! within 5 px of each 4-px cell, which answers matching's own queries — no neighbour beyond that
-//! reach can match — in O(1)), the map points near a candidate
+//! Voronoi cells answer nearest-neighbour queries in O(log n), and in grids of the features
+//! within 5 px and within 2 px of each 4-px cell, which answer matching's own queries — no
+//! neighbour beyond that reach can match — in O(1)), the map points near a candidate
 //! location, and an approximate eye → map similarity (from one basis correspondence). Output: a
 //! [`Hypothesis`] with the refitted similarity, its inliers, its RMS residual and the log10 of its
 //! expected number of false alarms — or nothing. The refit also finds how far the eye-point's
@@ -74,12 +74,19 @@ pub struct EyeFeatures {
     /// The features within [`NEAR_PX`] of each 4-px cell: matching, which wants no neighbour
     /// farther than that, looks its neighbours up there instead of in the triangulation.
     reach: ReachGrid,
+    /// The same within [`CLOSE_PX`]: the matchings at the inlier tolerance (most of them), whose
+    /// cells list about a third as many features.
+    close: ReachGrid,
     field: (u32, u32),
 }
 
 /// The reach of [`EyeFeatures`]'s grid of features near each cell, eye px: the widest matching
 /// tolerance (the search tolerance, 3 px by default) plus a corner's shift along its bisector.
 const NEAR_PX: f64 = 5.0;
+
+/// The reach of [`EyeFeatures`]'s second grid, eye px: the inlier tolerance (1 px by default)
+/// plus a corner's shift, and the refinement's middle round (2 px).
+const CLOSE_PX: f64 = 2.0;
 
 /// A pose is refined only when the best two-point model of its RANSAC explains at least this
 /// share of `min_inliers` at the inlier tolerance (when RANSAC runs). Refinement widens the
@@ -97,7 +104,7 @@ impl EyeFeatures {
     /// look-ups; refused when a coordinate is NaN, infinite or too large to triangulate.
     ///
     /// # Runtime
-    /// O(n) and the reach grid's cells; the triangulation, O(n log n), at the first
+    /// O(n) and the two reach grids' cells; the triangulation, O(n log n), at the first
     /// [`EyeFeatures::nearest`].
     pub fn new(points: Vec<[f64; 2]>, field: (u32, u32)) -> Result<Self, VerifyError> {
         // What the triangulation would refuse, refused now: it is built only when first asked.
@@ -106,7 +113,8 @@ impl EyeFeatures {
         }
         let units = vec![[0.0; 2]; points.len()];
         let reach = ReachGrid::new(&points, field, NEAR_PX);
-        Ok(Self { points, directions: Vec::new(), units, tri: std::sync::OnceLock::new(), reach, field })
+        let close = ReachGrid::new(&points, field, CLOSE_PX);
+        Ok(Self { points, directions: Vec::new(), units, tri: std::sync::OnceLock::new(), reach, close, field })
     }
 
     /// The triangulation, built at the first call (`None` if spade refuses the points, which
@@ -444,12 +452,18 @@ fn correspond(
     // The eye features matched, a bit each: read out in the features' order at the end, with no
     // sort (a few words for a view's 150 features).
     let mut matched = vec![0u64; eye.points.len().div_ceil(64)];
-    // A feature farther than `tol + |shift|` cannot match: within that reach, the grid's cell
-    // knows every candidate (the same nearest feature as the triangulation's, when it can match).
-    let gated = tol + shift.abs() <= NEAR_PX;
+    // A feature farther than `tol + |shift|` cannot match (its residual is at least its distance
+    // less the shift): within that reach, a grid's cell knows every candidate, and its nearest is
+    // the triangulation's whenever that can match. So the answer is the same from the closer
+    // grid, the wider one or the triangulation, whichever is the first to reach that far.
+    let reach = tol + shift.abs();
+    let grid = if reach <= CLOSE_PX { Some(&eye.close) } else { (reach <= NEAR_PX).then_some(&eye.reach) };
     for &(mi, q) in projected {
         // (Only the feature: its residual below is the distance that counts.)
-        let nearest = if gated { eye.reach.nearest_squared(&eye.points, q) } else { eye.nearest(q) };
+        let nearest = match grid {
+            Some(grid) => grid.nearest_squared(&eye.points, q),
+            None => eye.nearest(q),
+        };
         if let Some((ei, _)) = nearest {
             let d = eye.residual(ei, q, shift);
             if d <= tol && best[ei].is_none_or(|(_, bd)| d < bd) && gate.agrees(eye, ei, mi) {
@@ -810,9 +824,9 @@ mod tests {
 
     #[test]
     fn matching_through_the_reach_grid_finds_what_brute_force_finds() {
-        // Matches looked up in the grid (within reach) or the triangulation (beyond it) equal
-        // those of brute-force nearest neighbours, at the tolerances verification uses and with
-        // corners shifted along their bisectors.
+        // Matches looked up in the close grid (to 2 px), the wide one (to 5 px) or the
+        // triangulation (beyond) equal those of brute-force nearest neighbours, at the tolerances
+        // verification uses, with corners shifted along their bisectors, and at each grid's edge.
         let pts = lcg_points(150, 5, 256.0);
         let mut rng = ChaCha8Rng::seed_from_u64(6);
         let dirs: Vec<f64> = (0..pts.len()).map(|_| rng.random_range(-3.1..3.1)).collect();
@@ -820,7 +834,9 @@ mod tests {
         let projected: Vec<(u32, [f64; 2])> =
             lcg_points(2000, 7, 255.0).into_iter().enumerate().map(|(i, q)| (i as u32, q)).collect();
         let gate = Gate { map_dirs: &[], rotation: 0.0, tolerance: 1.0 };
-        for (tol, shift) in [(3.0, 0.0), (2.0, 0.8), (1.0, -1.5), (1.0, 0.0), (4.5, 0.5), (6.0, 0.0)] {
+        let cases = [(3.0, 0.0), (2.0, 0.8), (1.0, -1.5), (1.0, 0.0), (4.5, 0.5), (6.0, 0.0)];
+        let edges = [(2.0, 0.0), (1.5, -0.5), (0.5, 1.2), (2.0, 0.01), (5.0, 0.0)];
+        for (tol, shift) in cases.into_iter().chain(edges) {
             let mut want: Vec<Option<(u32, f64)>> = vec![None; pts.len()];
             for &(mi, q) in &projected {
                 let (ei, _) = brute_force_nearest(&pts, q).unwrap();
