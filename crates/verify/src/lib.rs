@@ -80,8 +80,9 @@ pub struct EyeFeatures {
     field: (u32, u32),
 }
 
-/// The reach of [`EyeFeatures`]'s grid of features near each cell, eye px: the widest matching
-/// tolerance (the search tolerance, 3 px by default) plus a corner's shift along its bisector.
+/// The reach of [`EyeFeatures`]'s wider grid of features near each cell, eye px: the widest
+/// matching tolerance (the search tolerance, 3 px by default) plus a corner's shift along its
+/// bisector.
 const NEAR_PX: f64 = 5.0;
 
 /// The reach of [`EyeFeatures`]'s second grid, eye px: the inlier tolerance (1 px by default)
