@@ -1,10 +1,11 @@
 //! The hash table: every (basis, neighbour) of the map under its key, and voting.
 
+use std::cell::OnceCell;
 use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 use waferloc_features::Corner;
-use waferloc_quadtree::{Region, ZGrid};
+use waferloc_quadtree::{Region, ZGrid, ZRanges};
 
 use crate::key::{
     corner_class, orientation_key, voting_sigma, wrap_quarter, BasisFrame, BasisKeys, Binning, KeySpace, BASIS_CLASSES,
@@ -16,6 +17,9 @@ use crate::HashError;
 /// Bases whose orientation key is within 5° of ±45° are not stored: there the nearest layout
 /// axis to the basis, which corner classes count from, is ill-defined.
 const FAR_FROM_AXES: f64 = 40.0 * std::f64::consts::PI / 180.0;
+
+/// Most length bands an index may have ([`IndexConfig::length_bands`]).
+const MAX_LENGTH_BANDS: u32 = 64;
 
 /// Why the index stores no basis between two corners ([`IndexConfig::stored_basis`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
@@ -69,7 +73,23 @@ pub struct IndexConfig {
     ///
     /// [`key::corner_class`]: crate::key::corner_class
     pub corner_classes: bool,
+    /// Bands of basis length, equal on a log scale over `basis_min_px..=basis_max_px`: within
+    /// its class, a basis is numbered by its band before its place on the map, so a vote reads
+    /// in every bin only the bases long enough and short enough to be its counterpart at a scale
+    /// of `scale_range` ([`IndexConfig::length_bands_for`]). 1: every length. Default 16
+    /// (`docs/BENCHMARKS.md`, "Bases numbered by length").
+    #[serde(default = "default_length_bands")]
+    pub length_bands: u32,
 }
+
+fn default_length_bands() -> u32 {
+    16
+}
+
+/// How far, as a share, a basis's two-point pose may lie outside `scale_range` and still be
+/// worth verifying: the pose of two corners is good to a few per cent. Votes skip the bases
+/// farther out ([`IndexConfig::length_bands_for`]), and the localizer the poses.
+pub const SCALE_SLACK: f64 = 0.03;
 
 impl Default for IndexConfig {
     fn default() -> Self {
@@ -86,6 +106,7 @@ impl Default for IndexConfig {
             bins_phi: 30,
             quadtree_cell_px: 64.0,
             corner_classes: true,
+            length_bands: default_length_bands(),
         }
     }
 }
@@ -182,6 +203,9 @@ impl IndexConfig {
         if !(self.quadtree_cell_px.is_finite() && self.quadtree_cell_px >= 1.0) {
             return bad("quadtree_cell_px", self.quadtree_cell_px);
         }
+        if !(1..=MAX_LENGTH_BANDS).contains(&self.length_bands) {
+            return bad("length_bands", self.length_bands as f64);
+        }
         Ok(())
     }
 
@@ -239,6 +263,35 @@ impl IndexConfig {
         }
     }
 
+    /// The length band of a stored basis `length_px` long (map px): `0..length_bands`, equal
+    /// bands of `ln(length)` over the stored lengths, the ends taking what lies beyond them.
+    pub fn length_band(&self, length_px: f64) -> usize {
+        let n = self.length_bands.max(1) as f64;
+        let t = (length_px / self.basis_min_px).ln() / (self.basis_max_px / self.basis_min_px).ln();
+        // NaN and the ends alike: `as` saturates, the clamp does the rest.
+        ((t * n).floor() as i64).clamp(0, n as i64 - 1) as usize
+    }
+
+    /// The length bands that hold every stored basis that an eye-point basis `eye_px` long can
+    /// match at a scale of `scale_range` widened by [`SCALE_SLACK`], or `None` when no stored
+    /// length is such. Bands are whole, so some bases just outside come along.
+    ///
+    /// ```
+    /// use waferloc_hash::IndexConfig;
+    /// // Bases of 40–80 map px in 16 bands, eye-points at scales 0.8–1.25.
+    /// let c = IndexConfig::default();
+    /// assert_eq!(c.length_bands_for(60.0), Some(c.length_band(60.0 * 0.8 * 0.97)..=c.length_band(60.0 * 1.25 * 1.03)));
+    /// assert_eq!(c.length_bands_for(150.0), None); // longer than any stored basis at every scale
+    /// ```
+    pub fn length_bands_for(&self, eye_px: f64) -> Option<std::ops::RangeInclusive<usize>> {
+        let [s0, s1] = self.scale_range;
+        // A hair wider than the slack, so that rounding never drops a basis the localizer keeps.
+        let lo = eye_px * s0 * (1.0 - SCALE_SLACK) * (1.0 - 1e-9);
+        let hi = eye_px * s1 * (1.0 + SCALE_SLACK) * (1.0 + 1e-9);
+        (eye_px.is_finite() && hi >= self.basis_min_px && lo <= self.basis_max_px)
+            .then(|| self.length_band(lo)..=self.length_band(hi))
+    }
+
     /// This index with plain (u, v) bins instead, about as many per orientation key as the
     /// rehashed (ρ, θ) key space has: the comparison of BRIEF §2.3 at the same table size.
     pub fn plain_counterpart(&self) -> Self {
@@ -271,13 +324,15 @@ pub struct Basis {
 
 /// The geometric-hash index of a map.
 ///
-/// Bases are numbered by their class ([`basis_class`]: which way each of their two corners opens)
-/// and within a class in the Z order of their midpoints, and each bin's entries (basis ids) are
-/// sorted. So a vote reads, in every bin, only the run of the eye-point basis's own class — a
-/// ninth of the entries on the standard map, whose 16 classes in use are unevenly filled, at no
-/// cost in memory and no loss of true bases, whose L-corners keep their class — and the entries
-/// of any map region form a few contiguous runs within it: the linear quadtree of the paper's
-/// §3.1.
+/// Bases are numbered by their class ([`basis_class`]: which way each of their two corners
+/// opens), within a class by their length band ([`IndexConfig::length_band`]), and within a
+/// band in the Z order of their midpoints; each bin's entries (basis ids) are sorted. So a vote
+/// reads, in every bin, one run: the bases of the eye-point basis's own class in the bands its
+/// length can match ([`IndexConfig::length_bands_for`]) — a ninth of the entries on the
+/// standard map, whose 16 classes in use are unevenly filled, and of those about three quarters,
+/// at no cost in memory and no loss of true bases, whose L-corners keep their class and whose
+/// lengths their scale. The entries of any map region form a few contiguous runs within each
+/// band: the linear quadtree of the paper's §3.1.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct HashIndex {
     config: IndexConfig,
@@ -293,10 +348,10 @@ pub struct HashIndex {
     bases: Vec<Basis>,
     #[serde(with = "crate::raw")]
     basis_zkey: Vec<u32>,
-    /// Where each basis class's ids start, and (last) the number of bases:
-    /// [`BASIS_CLASSES`] + 1 ascending entries.
+    /// Where the ids of each group start, and (last) the number of bases: group
+    /// `class · length_bands + band`, [`BASIS_CLASSES`] · `length_bands` + 1 ascending entries.
     #[serde(with = "crate::raw")]
-    class_starts: Vec<u32>,
+    group_starts: Vec<u32>,
     /// The bins: entry counts, Rice parameters, block heads ([`crate::packed`]).
     bins: PackedBins,
     /// The bins' code. Not serialized: map files store it apart, read into memory or mapped
@@ -372,13 +427,15 @@ pub struct VoteConfig {
     /// basis with two votes is rarely an accident, and eye-points with few corners near their
     /// true basis get a candidate (`docs/BENCHMARKS.md`, "Matches from a grid").
     pub min_votes: u32,
-    /// Candidates returned per basis, most votes first. Default 8.
+    /// Candidates returned per basis, most votes first. Default 5: since votes read only the
+    /// bases of lengths the map serves at the eye-point's scales, 5 of them are about what 8 of
+    /// every length were (`docs/BENCHMARKS.md`, "Bases numbered by length").
     pub max_candidates: usize,
 }
 
 impl Default for VoteConfig {
     fn default() -> Self {
-        Self { feature_sigma_px: 0.35, voting_k: 2.5, orientation_tolerance_deg: 4.0, min_votes: 2, max_candidates: 8 }
+        Self { feature_sigma_px: 0.35, voting_k: 2.5, orientation_tolerance_deg: 4.0, min_votes: 2, max_candidates: 5 }
     }
 }
 
@@ -469,8 +526,10 @@ impl HashIndex {
         let orientations: Vec<f32> = features.iter().map(|c| c.orientation).collect();
         let bisectors: Vec<f32> = features.iter().map(|c| c.bisector).collect();
         let buckets = Buckets::new(&points, config.basis_max_px);
-        // The bases, numbered by class and then in Z order of their midpoints.
+        // The bases, numbered by group (class, then length band) and then in Z order of their
+        // midpoints.
         let in_bases: Vec<bool> = features.iter().map(|c| config.basis_corner(c, 0.0)).collect();
+        let bands = config.length_bands as usize;
         let mut bases: Vec<(usize, u32, Basis)> = Vec::new();
         for (i, p) in points.iter().enumerate() {
             if !in_bases[i] {
@@ -481,19 +540,21 @@ impl HashIndex {
                     return;
                 }
                 let Ok(k) = config.stored_keys(&features[i], &features[j as usize]) else { return };
-                bases.push((k.class, grid.key(k.frame.midpoint()), Basis { p1: i as u32, p2: j }));
+                let group = k.class * bands + config.length_band(k.frame.length);
+                bases.push((group, grid.key(k.frame.midpoint()), Basis { p1: i as u32, p2: j }));
             });
         }
         bases.sort_unstable_by_key(|b| (b.0, b.1, b.2.p1, b.2.p2));
         if bases.len() >= u32::MAX as usize {
             return Err(HashError::TooManyFeatures(features.len()));
         }
-        let mut class_starts = vec![0u32; BASIS_CLASSES + 1];
+        let groups = BASIS_CLASSES * bands;
+        let mut group_starts = vec![0u32; groups + 1];
         for b in &bases {
-            class_starts[b.0 + 1] += 1;
+            group_starts[b.0 + 1] += 1;
         }
-        for c in 0..BASIS_CLASSES {
-            class_starts[c + 1] += class_starts[c];
+        for g in 0..groups {
+            group_starts[g + 1] += group_starts[g];
         }
         let basis_zkey: Vec<u32> = bases.iter().map(|b| b.1).collect();
         let bases: Vec<Basis> = bases.into_iter().map(|b| b.2).collect();
@@ -549,7 +610,7 @@ impl HashIndex {
             bisectors,
             bases,
             basis_zkey,
-            class_starts,
+            group_starts,
             bins,
             codes,
             plain,
@@ -575,15 +636,16 @@ impl HashIndex {
         if self.orientations.len() != n || self.bisectors.len() != n {
             return Err("per-feature arrays differ in length".into());
         }
-        let classes = &self.class_starts;
-        if classes.len() != BASIS_CLASSES + 1
-            || classes[0] != 0
-            || !ascending(classes)
-            || classes[BASIS_CLASSES] as usize != self.bases.len()
+        let groups = &self.group_starts;
+        let n_groups = BASIS_CLASSES * self.config.length_bands as usize;
+        if groups.len() != n_groups + 1
+            || groups[0] != 0
+            || !ascending(groups)
+            || groups[n_groups] as usize != self.bases.len()
         {
-            return Err("basis classes missing or out of order".into());
+            return Err("basis groups missing or out of order".into());
         }
-        if self.basis_zkey.len() != self.bases.len() || !self.classes().all(|c| ascending(&self.basis_zkey[c])) {
+        if self.basis_zkey.len() != self.bases.len() || !self.groups().all(|g| ascending(&self.basis_zkey[g])) {
             return Err("basis keys missing or out of order".into());
         }
         let top_point = self.bases.iter().fold(0u32, |m, b| m.max(b.p1).max(b.p2));
@@ -668,33 +730,25 @@ impl HashIndex {
         }
     }
 
-    /// The basis-id runs of the bases whose midpoints lie in `region` (map px), as half-open
-    /// ascending ranges, none across two classes: the quadtree's answer, computed once per query.
-    pub fn region_filter(&self, region: &Region) -> Vec<std::ops::Range<u32>> {
-        let cells = self.grid.ranges(region);
-        let mut out: Vec<std::ops::Range<u32>> = Vec::new();
-        for c in self.classes() {
-            let (start, first) = (c.start, out.len());
-            for r in cells.index_ranges(&self.basis_zkey[c]) {
-                let r = (start + r.start) as u32..(start + r.end) as u32;
-                // Runs of a class that meet (no basis of it between their cells) are one run: a
-                // vote pays a search per run in every bin it reads.
-                match out.get_mut(first..).and_then(|own| own.last_mut()) {
-                    Some(last) if last.end == r.start => last.end = r.end,
-                    _ => out.push(r),
-                }
-            }
+    /// The bases whose midpoints lie in `region` (map px), for votes that read only them: the
+    /// quadtree's answer, made once per query, whose id runs are worked out group by group as
+    /// votes ask for them.
+    pub fn region_filter(&self, region: &Region) -> RegionFilter<'_> {
+        RegionFilter {
+            index: self,
+            cells: self.grid.ranges(region),
+            runs: vec![OnceCell::new(); self.group_starts.len() - 1],
         }
-        out
     }
 
-    /// Each basis class's ids, as index ranges into the bases.
-    fn classes(&self) -> impl Iterator<Item = std::ops::Range<usize>> + '_ {
-        self.class_starts.windows(2).map(|w| w[0] as usize..w[1] as usize)
+    /// Each group's ids (class, then length band), as index ranges into the bases.
+    fn groups(&self) -> impl Iterator<Item = std::ops::Range<usize>> + '_ {
+        self.group_starts.windows(2).map(|w| w[0] as usize..w[1] as usize)
     }
 
     /// Votes with one eye-point basis `(e1, e2)` (indices into `eye`, eye px) for the stored
-    /// bases; `filter` restricts the vote to bases from [`HashIndex::region_filter`].
+    /// bases; `filter` (this index's [`HashIndex::region_filter`]) restricts the vote to the
+    /// bases of a region.
     /// Appends to `out` the best candidates, most votes first.
     ///
     /// # Runtime
@@ -704,7 +758,7 @@ impl HashIndex {
         &self,
         eye: &[Corner],
         (e1, e2): (usize, usize),
-        filter: Option<&[std::ops::Range<u32>]>,
+        filter: Option<&RegionFilter>,
         cfg: &VoteConfig,
         stats: &mut VoteStats,
         out: &mut Vec<Vote>,
@@ -714,16 +768,26 @@ impl HashIndex {
         let dphi = cfg.orientation_tolerance_deg.to_radians();
         let reach = self.config.neighbourhood * frame.length;
         let mid = frame.midpoint();
-        // Only the bases of this basis's class can be its counterpart: in each bin, their run.
-        let Some(ids) = self.class_starts.get(class..=class + 1).map(|w| w[0]..w[1]) else { return };
-        let whole_class = [ids.clone()];
-        let within_filter: Vec<std::ops::Range<u32>>;
+        // Only the bases of this basis's class and of lengths its own can match at a scale the
+        // map serves can be its counterpart: in each bin, their run.
+        let Some(bands) = self.config.length_bands_for(frame.length) else { return };
+        let first = class * self.config.length_bands as usize;
+        let Some(ids) = self
+            .group_starts
+            .get(first + bands.start())
+            .zip(self.group_starts.get(first + bands.end() + 1))
+            .map(|(&s, &e)| s..e)
+        else {
+            return;
+        };
+        let feasible = [ids];
+        let regional: Vec<std::ops::Range<u32>>;
         let filter: &[std::ops::Range<u32>] = match filter {
-            None => &whole_class,
+            None => &feasible,
             Some(f) => {
-                within_filter =
-                    f.iter().map(|r| r.start.max(ids.start)..r.end.min(ids.end)).filter(|r| !r.is_empty()).collect();
-                &within_filter
+                debug_assert!(std::ptr::eq(f.index, self), "a region filter of another index");
+                regional = f.runs(class, bands);
+                &regional
             }
         };
         if filter.is_empty() {
@@ -786,6 +850,48 @@ impl HashIndex {
     /// The feature orientations, radians mod 90°.
     pub fn orientations(&self) -> &[f32] {
         &self.orientations
+    }
+}
+
+/// The bases whose midpoints lie in a map region ([`HashIndex::region_filter`]): the quadtree's
+/// cells, and each group's (class and length band's) id runs in them, found the first time a
+/// vote reads that group. A query's votes read a few classes of the sixteen, and of each the
+/// bands their bases' lengths can match.
+pub struct RegionFilter<'a> {
+    index: &'a HashIndex,
+    cells: ZRanges,
+    runs: Vec<OnceCell<Vec<std::ops::Range<u32>>>>,
+}
+
+impl RegionFilter<'_> {
+    /// Group `g`'s ids in the region, as ascending half-open runs.
+    fn group_runs(&self, g: usize) -> &[std::ops::Range<u32>] {
+        let Some(cell) = self.runs.get(g) else { return &[] };
+        cell.get_or_init(|| {
+            let w = &self.index.group_starts[g..g + 2];
+            let (start, end) = (w[0] as usize, w[1] as usize);
+            self.cells
+                .index_ranges(&self.index.basis_zkey[start..end])
+                .map(|r| (start + r.start) as u32..(start + r.end) as u32)
+                .collect()
+        })
+    }
+
+    /// The ids in the region of `class`'s bases in length `bands`, as ascending half-open runs;
+    /// runs that meet (no basis between their cells, or the end of one band and the start of
+    /// the next) are one, because a vote pays a search per run in every bin it reads.
+    fn runs(&self, class: usize, bands: std::ops::RangeInclusive<usize>) -> Vec<std::ops::Range<u32>> {
+        let first = class * self.index.config.length_bands as usize;
+        let mut out: Vec<std::ops::Range<u32>> = Vec::new();
+        for band in bands {
+            for r in self.group_runs(first + band) {
+                match out.last_mut() {
+                    Some(last) if last.end == r.start => last.end = r.end,
+                    _ => out.push(r.clone()),
+                }
+            }
+        }
+        out
     }
 }
 
@@ -1051,7 +1157,10 @@ mod tests {
     fn a_vote_of_its_own_class_finds_the_true_basis_first_and_a_region_keeps_only_its_bases() {
         let map = l_corners(0.3, 900, 11);
         let index = HashIndex::build(&map, 600.0, 600.0, IndexConfig::default()).unwrap();
-        assert!(index.class_starts.windows(2).filter(|w| w[1] > w[0]).count() >= 12, "{:?}", index.class_starts);
+        let bands = index.config.length_bands as usize;
+        let classes_used =
+            (0..BASIS_CLASSES).filter(|c| index.group_starts[(c + 1) * bands] > index.group_starts[c * bands]);
+        assert!(classes_used.count() >= 12, "{:?}", index.group_starts);
         let eye = seen(&map, 0.9, 1.1);
         let cfg = VoteConfig::default();
         let near = |a: [f64; 2], b: [f32; 2]| (a[0] - b[0] as f64).hypot(a[1] - b[1] as f64) < 1e-3;
@@ -1105,6 +1214,60 @@ mod tests {
         }
         assert_eq!(tried, 20);
         assert!(regional_votes > 40, "{regional_votes} regional votes");
+    }
+
+    #[test]
+    fn votes_read_every_length_a_scale_of_the_range_can_match_and_few_others() {
+        let map = l_corners(0.3, 900, 11);
+        let banded = HashIndex::build(&map, 600.0, 600.0, IndexConfig::default()).unwrap();
+        let one_band = IndexConfig { length_bands: 1, ..IndexConfig::default() };
+        let whole = HashIndex::build(&map, 600.0, 600.0, one_band).unwrap();
+        assert_eq!(banded.entry_count(), whole.entry_count());
+        let eye = seen(&map, 0.9, 1.1);
+        let every = VoteConfig { min_votes: 1, max_candidates: usize::MAX, ..VoteConfig::default() };
+        let [s0, s1] = banded.config.scale_range;
+        // Each vote by its map basis's two points, with the scale its pose would have.
+        let votes = |index: &HashIndex, order: (usize, usize)| {
+            let mut votes = Vec::new();
+            index.vote(&eye, order, None, &every, &mut VoteStats::default(), &mut votes);
+            let (c1, c2) = (&eye[order.0], &eye[order.1]);
+            let eye_px = ((c2.x - c1.x) as f64).hypot((c2.y - c1.y) as f64);
+            let mut out: Vec<([u64; 4], u32, f64)> = votes
+                .iter()
+                .map(|v| {
+                    let (a, b) = index.basis_points(v.basis).unwrap();
+                    let scale = (b[0] - a[0]).hypot(b[1] - a[1]) / eye_px;
+                    ([a[0].to_bits(), a[1].to_bits(), b[0].to_bits(), b[1].to_bits()], v.votes, scale)
+                })
+                .collect();
+            out.sort_by_key(|v| v.0);
+            out
+        };
+        let served = |s: f64| s >= s0 * (1.0 - SCALE_SLACK) && s <= s1 * (1.0 + SCALE_SLACK);
+        let (mut tried, mut read, mut left_out) = (0, 0, 0);
+        for i in (0..map.len()).step_by(7) {
+            for j in i + 1..map.len() {
+                let d = (eye[i].x - eye[j].x).hypot(eye[i].y - eye[j].y) as f64;
+                // Eye bases of every length a vote takes, short and long ones too.
+                if !(30.0..100.0).contains(&d) || !banded.eye_basis_usable(&eye, (i, j), &every) || tried == 60 {
+                    continue;
+                }
+                tried += 1;
+                let (b, w) = (votes(&banded, (i, j)), votes(&whole, (i, j)));
+                // The same counts for every basis the banded vote reads, and it reads every one
+                // whose pose lies at a scale served.
+                for v in &b {
+                    assert!(w.iter().any(|u| u.0 == v.0 && u.1 == v.1), "basis {v:?} voted only with bands");
+                }
+                for u in w.iter().filter(|u| served(u.2)) {
+                    assert!(b.iter().any(|v| v.0 == u.0), "basis {u:?} at a served scale left out");
+                }
+                read += b.len();
+                left_out += w.len() - b.len();
+            }
+        }
+        assert_eq!(tried, 60);
+        assert!(left_out > read / 10, "{left_out} bases left out, {read} read");
     }
 
     #[test]

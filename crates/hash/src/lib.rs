@@ -12,11 +12,13 @@
 //! - Keys are unchanged by any rotation, scale, translation and contrast polarity of the image
 //!   (property-tested in [`key`]).
 //! - Bases are numbered by their class (which way each of their two L-corners opens,
-//!   [`key::basis_class`], unchanged by any similarity: property-tested), then in Z order of their
-//!   midpoints, and every bin is sorted by basis id. So a vote reads only its own class's run of
-//!   each bin (a ninth of the entries on the standard map), and a map region is a few id runs per class
-//!   ([`HashIndex::region_filter`], on top of `waferloc-quadtree`): a regional vote visits only
-//!   that region's entries.
+//!   [`key::basis_class`], unchanged by any similarity: property-tested), then by their length
+//!   band ([`IndexConfig::length_band`]), then in Z order of their midpoints, and every bin is
+//!   sorted by basis id. So a vote reads one run of each bin: its own class's bases of the
+//!   lengths its basis can match at a scale the map serves (a ninth of the entries on the
+//!   standard map, and of those about three quarters; tested against a vote of every length),
+//!   and a map region is a few id runs per band ([`HashIndex::region_filter`], on top of
+//!   `waferloc-quadtree`): a regional vote visits only that region's entries.
 //! - The table grows linearly with the map's features: bases per feature and neighbours per basis
 //!   are bounded by the basis-length band and the neighbourhood radius.
 //! - Each bin's ids are stored as Rice-coded gaps ([`packed`]), about 2 bytes an entry; the code
@@ -41,7 +43,10 @@ pub(crate) fn unit_sequence(mut state: u64) -> impl FnMut() -> f32 {
     }
 }
 
-pub use index::{Basis, HashIndex, IndexConfig, MemoryAccount, SharedCodes, Unstored, Vote, VoteConfig, VoteStats};
+pub use index::{
+    Basis, HashIndex, IndexConfig, MemoryAccount, RegionFilter, SharedCodes, Unstored, Vote, VoteConfig, VoteStats,
+    SCALE_SLACK,
+};
 pub use key::Binning;
 pub use select::select_bases;
 

@@ -5,7 +5,7 @@ use waferloc_features::{
     blur_sigma_px, blur_sigma_px_of, deconvolve, detect_corners, edge_samples, edge_samples_of, Corner, DetectorConfig,
     EdgeConfig, EdgeRaster, GrayImage, SmoothedGradient,
 };
-use waferloc_hash::{select_bases, Vote, VoteConfig, VoteStats};
+use waferloc_hash::{select_bases, Vote, VoteConfig, VoteStats, SCALE_SLACK};
 use waferloc_quadtree::Region;
 use waferloc_verify::{
     chance_log10, explained, fit_precision, holes, local_chance_rate, model_chance_rate, verify, Coverage, EyeFeatures,
@@ -741,7 +741,7 @@ impl<'m> Localizer<'m> {
                 pending.clear();
                 // The candidate whose pose lays the most edge samples on the map's edges.
                 let mut best_by_edges: Option<(usize, Pending)> = None;
-                self.map.index().vote(&corners, order, filter.as_deref(), &vote_cfg, &mut trace.stats, &mut votes);
+                self.map.index().vote(&corners, order, filter.as_ref(), &vote_cfg, &mut trace.stats, &mut votes);
                 any_candidate |= !votes.is_empty();
                 let top = votes.first().map_or(0, |v| v.votes);
                 for (rank, v) in votes.iter().enumerate() {
@@ -759,7 +759,7 @@ impl<'m> Localizer<'m> {
                     };
                     // A pose at a scale the map does not serve is no answer: skip it unverified.
                     let s0 = initial.scale();
-                    if s0 < s_lo * 0.97 || s0 > s_hi * 1.03 {
+                    if s0 < s_lo * (1.0 - SCALE_SLACK) || s0 > s_hi * (1.0 + SCALE_SLACK) {
                         continue;
                     }
                     // Nor is one the tool rules out; a basis's pose is good to a few degrees and per cent.
