@@ -68,33 +68,29 @@ impl PointGrid {
         (c / CELL_PX).floor() as i64
     }
 
-    /// The points whose x lies within `x0 ..= x1`, and some beside them: the columns of cells
-    /// that hold them, one more on each side.
-    fn columns(&self, x0: f64, x1: f64) -> &[[f64; 2]] {
-        let first = (Self::cell_of(x0) - 1 - self.origin.0).clamp(0, self.cols);
-        let end = (Self::cell_of(x1) + 2 - self.origin.0).clamp(first, self.cols);
-        &self.points
-            [self.starts[(first * self.rows) as usize] as usize..self.starts[(end * self.rows) as usize] as usize]
+    /// The points of the cells that meet the square of half-side `radius` about `p`, a run of
+    /// each column's cells at a time (and so some points beside the square).
+    fn runs_around(&self, p: [f64; 2], radius: f64) -> impl Iterator<Item = &[[f64; 2]]> + '_ {
+        let (x0, y0) = self.origin;
+        let (xlo, xhi) = (Self::cell_of(p[0] - radius).max(x0), Self::cell_of(p[0] + radius).min(x0 + self.cols - 1));
+        let (ylo, yhi) = (Self::cell_of(p[1] - radius).max(y0), Self::cell_of(p[1] + radius).min(y0 + self.rows - 1));
+        // No columns when no row meets the square.
+        let xhi = if ylo <= yhi { xhi } else { xlo - 1 };
+        (xlo..=xhi).map(move |x| {
+            let column = (x - x0) * self.rows - y0;
+            let (s, e) = (self.starts[(column + ylo) as usize], self.starts[(column + yhi) as usize + 1]);
+            &self.points[s as usize..e as usize]
+        })
     }
 
     /// The point nearest `p` within `radius`, if any; of points equally near, the first in the
     /// cells around `p`, column by column.
     pub fn nearest_within(&self, p: [f64; 2], radius: f64) -> Option<[f64; 2]> {
-        let (x0, y0) = self.origin;
-        let (xlo, xhi) = (Self::cell_of(p[0] - radius).max(x0), Self::cell_of(p[0] + radius).min(x0 + self.cols - 1));
-        let (ylo, yhi) = (Self::cell_of(p[1] - radius).max(y0), Self::cell_of(p[1] + radius).min(y0 + self.rows - 1));
-        if ylo > yhi {
-            return None;
-        }
         let mut best: Option<([f64; 2], f64)> = None;
-        for x in xlo..=xhi {
-            let column = (x - x0) * self.rows - y0;
-            let (s, e) = (self.starts[(column + ylo) as usize], self.starts[(column + yhi) as usize + 1]);
-            for &q in &self.points[s as usize..e as usize] {
-                let d2 = (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2);
-                if d2 <= radius * radius && best.is_none_or(|(_, b)| d2 < b) {
-                    best = Some((q, d2));
-                }
+        for &q in self.runs_around(p, radius).flatten() {
+            let d2 = (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2);
+            if d2 <= radius * radius && best.is_none_or(|(_, b)| d2 < b) {
+                best = Some((q, d2));
             }
         }
         best.map(|(q, _)| q)
@@ -177,7 +173,7 @@ pub(crate) fn recurring_shifts(
     let step = from.len().div_ceil(SAMPLE).max(1);
     let sample: Vec<[f64; 2]> = from.iter().step_by(step).copied().collect();
     for m in &sample {
-        for q in to.columns(m[0] - reach, m[0] + reach) {
+        for q in to.runs_around(*m, reach).flatten() {
             let d = [q[0] - m[0], q[1] - m[1]];
             if d[0] * d[0] + d[1] * d[1] > reach * reach {
                 continue;
