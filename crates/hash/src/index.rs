@@ -284,12 +284,30 @@ impl IndexConfig {
     /// assert_eq!(c.length_bands_for(150.0), None); // longer than any stored basis at every scale
     /// ```
     pub fn length_bands_for(&self, eye_px: f64) -> Option<std::ops::RangeInclusive<usize>> {
-        let [s0, s1] = self.scale_range;
+        let [s0, s1] = self.verified_scales();
         // A hair wider than the slack, so that rounding never drops a basis the localizer keeps.
-        let lo = eye_px * s0 * (1.0 - SCALE_SLACK) * (1.0 - 1e-9);
-        let hi = eye_px * s1 * (1.0 + SCALE_SLACK) * (1.0 + 1e-9);
+        let lo = eye_px * s0 * (1.0 - 1e-9);
+        let hi = eye_px * s1 * (1.0 + 1e-9);
         (eye_px.is_finite() && hi >= self.basis_min_px && lo <= self.basis_max_px)
             .then(|| self.length_band(lo)..=self.length_band(hi))
+    }
+
+    /// The scales at which a basis's two-point pose is worth verifying: `scale_range` widened by
+    /// [`SCALE_SLACK`] each way. Votes read the bases of these scales, and the localizer skips
+    /// the poses outside them.
+    pub fn verified_scales(&self) -> [f64; 2] {
+        let [s0, s1] = self.scale_range;
+        [s0 * (1.0 - SCALE_SLACK), s1 * (1.0 + SCALE_SLACK)]
+    }
+
+    /// The number of basis groups: each class's length bands.
+    fn group_count(&self) -> usize {
+        BASIS_CLASSES * self.length_bands as usize
+    }
+
+    /// The group of the bases of `class` in length `band`: bases are numbered group by group.
+    fn group(&self, class: usize, band: usize) -> usize {
+        class * self.length_bands as usize + band
     }
 
     /// This index with plain (u, v) bins instead, about as many per orientation key as the
@@ -529,7 +547,6 @@ impl HashIndex {
         // The bases, numbered by group (class, then length band) and then in Z order of their
         // midpoints.
         let in_bases: Vec<bool> = features.iter().map(|c| config.basis_corner(c, 0.0)).collect();
-        let bands = config.length_bands as usize;
         let mut bases: Vec<(usize, u32, Basis)> = Vec::new();
         for (i, p) in points.iter().enumerate() {
             if !in_bases[i] {
@@ -540,7 +557,7 @@ impl HashIndex {
                     return;
                 }
                 let Ok(k) = config.stored_keys(&features[i], &features[j as usize]) else { return };
-                let group = k.class * bands + config.length_band(k.frame.length);
+                let group = config.group(k.class, config.length_band(k.frame.length));
                 bases.push((group, grid.key(k.frame.midpoint()), Basis { p1: i as u32, p2: j }));
             });
         }
@@ -548,7 +565,7 @@ impl HashIndex {
         if bases.len() >= u32::MAX as usize {
             return Err(HashError::TooManyFeatures(features.len()));
         }
-        let groups = BASIS_CLASSES * bands;
+        let groups = config.group_count();
         let mut group_starts = vec![0u32; groups + 1];
         for b in &bases {
             group_starts[b.0 + 1] += 1;
@@ -637,7 +654,7 @@ impl HashIndex {
             return Err("per-feature arrays differ in length".into());
         }
         let groups = &self.group_starts;
-        let n_groups = BASIS_CLASSES * self.config.length_bands as usize;
+        let n_groups = self.config.group_count();
         if groups.len() != n_groups + 1
             || groups[0] != 0
             || !ascending(groups)
@@ -771,11 +788,10 @@ impl HashIndex {
         // Only the bases of this basis's class and of lengths its own can match at a scale the
         // map serves can be its counterpart: in each bin, their run.
         let Some(bands) = self.config.length_bands_for(frame.length) else { return };
-        let first = class * self.config.length_bands as usize;
         let Some(ids) = self
             .group_starts
-            .get(first + bands.start())
-            .zip(self.group_starts.get(first + bands.end() + 1))
+            .get(self.config.group(class, *bands.start()))
+            .zip(self.group_starts.get(self.config.group(class, *bands.end()) + 1))
             .map(|(&s, &e)| s..e)
         else {
             return;
@@ -881,10 +897,9 @@ impl RegionFilter<'_> {
     /// runs that meet (no basis between their cells, or the end of one band and the start of
     /// the next) are one, because a vote pays a search per run in every bin it reads.
     fn runs(&self, class: usize, bands: std::ops::RangeInclusive<usize>) -> Vec<std::ops::Range<u32>> {
-        let first = class * self.index.config.length_bands as usize;
         let mut out: Vec<std::ops::Range<u32>> = Vec::new();
         for band in bands {
-            for r in self.group_runs(first + band) {
+            for r in self.group_runs(self.index.config.group(class, band)) {
                 match out.last_mut() {
                     Some(last) if last.end == r.start => last.end = r.end,
                     _ => out.push(r.clone()),
@@ -1225,7 +1240,7 @@ mod tests {
         assert_eq!(banded.entry_count(), whole.entry_count());
         let eye = seen(&map, 0.9, 1.1);
         let every = VoteConfig { min_votes: 1, max_candidates: usize::MAX, ..VoteConfig::default() };
-        let [s0, s1] = banded.config.scale_range;
+        let [s0, s1] = banded.config.verified_scales();
         // Each vote by its map basis's two points, with the scale its pose would have.
         let votes = |index: &HashIndex, order: (usize, usize)| {
             let mut votes = Vec::new();
@@ -1243,7 +1258,7 @@ mod tests {
             out.sort_by_key(|v| v.0);
             out
         };
-        let served = |s: f64| s >= s0 * (1.0 - SCALE_SLACK) && s <= s1 * (1.0 + SCALE_SLACK);
+        let served = |s: f64| s >= s0 && s <= s1;
         let (mut tried, mut read, mut left_out) = (0, 0, 0);
         for i in (0..map.len()).step_by(7) {
             for j in i + 1..map.len() {

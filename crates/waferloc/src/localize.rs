@@ -5,7 +5,7 @@ use waferloc_features::{
     blur_sigma_px, blur_sigma_px_of, deconvolve, detect_corners, edge_samples, edge_samples_of, Corner, DetectorConfig,
     EdgeConfig, EdgeRaster, GrayImage, SmoothedGradient,
 };
-use waferloc_hash::{select_bases, Vote, VoteConfig, VoteStats, SCALE_SLACK};
+use waferloc_hash::{select_bases, Vote, VoteConfig, VoteStats};
 use waferloc_quadtree::Region;
 use waferloc_verify::{
     chance_log10, explained, fit_precision, holes, local_chance_rate, model_chance_rate, verify, Coverage, EyeFeatures,
@@ -716,7 +716,8 @@ impl<'m> Localizer<'m> {
             None => None,
         };
         let mut edge_screening = if edges.is_some() { cfg.edge_screened_candidates } else { 0 };
-        let [s_lo, s_hi] = self.map.index().config().scale_range;
+        let s_hi = self.map.index().config().scale_range[1];
+        let verified = self.map.index().config().verified_scales();
         let reach = s_hi * (field.0 as f64).hypot(field.1 as f64) / 2.0;
         let filter = region.map(|r| self.map.index().region_filter(&r.grown(reach)));
         let screening = cfg.screened_candidates > 0;
@@ -759,7 +760,7 @@ impl<'m> Localizer<'m> {
                     };
                     // A pose at a scale the map does not serve is no answer: skip it unverified.
                     let s0 = initial.scale();
-                    if s0 < s_lo * (1.0 - SCALE_SLACK) || s0 > s_hi * (1.0 + SCALE_SLACK) {
+                    if s0 < verified[0] || s0 > verified[1] {
                         continue;
                     }
                     // Nor is one the tool rules out; a basis's pose is good to a few degrees and per cent.
