@@ -1,6 +1,6 @@
 //! End-to-end tests of the `waferloc` binary on the checked-in `fixtures/` (written by
 //! `cargo xtask fixtures`): build from an image and from tiles, info, locate in both formats with
-//! priors and overlays, serve, and each kind of bad input.
+//! priors and overlays, serve, a reader that stops early, and each kind of bad input.
 
 #![allow(clippy::unwrap_used)]
 
@@ -274,6 +274,22 @@ fn serve_answers_each_request_line_and_survives_bad_ones() {
     assert_eq!(lines[5]["status"], "error");
     let truth: Vec<Option<[f64; 2]>> = vec![eyes[1].1, eyes[2].1];
     check_answers(&[lines[0].clone(), lines[2].clone()], &truth, [0.0, 0.0]);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_reader_that_stops_early_is_no_error() {
+    let dir = scratch("pipe");
+    let map = build(&dir);
+    let eyes: Vec<PathBuf> = eyes().into_iter().map(|(e, _)| e).collect();
+    for args in [vec!["info".into(), map.clone()], [vec!["locate".into(), map.clone()], eyes].concat()] {
+        let mut child = bin().args(&args).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+        // The reader is gone before the first line is written: loading the map takes longer.
+        drop(child.stdout.take());
+        let out = child.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success() && err.is_empty(), "{args:?}: exit {:?}: {err}", out.status.code());
+    }
     std::fs::remove_dir_all(&dir).ok();
 }
 
