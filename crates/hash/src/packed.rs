@@ -8,7 +8,9 @@
 //! whole beside the byte where its code starts, and the other ids as gaps — first the `k` low
 //! bits of every gap, then every gap's `gap >> k` as that many zero bits and a one, least
 //! significant bit first. Two streams, so that decoding reads the low bits at fixed places,
-//! apart from the chain through the unary parts. Each bin's head (block index, count, `k`, and
+//! apart from the chain through the unary parts, whose ends it finds by clearing the lowest set
+//! bit of 56 bits at a time (about 0.6 of the time of counting zeros one gap at a time,
+//! `docs/BENCHMARKS.md`, "A faster Rice decoder"). Each bin's head (block index, count, `k`, and
 //! its first block's head) sits in one 16-byte record, so a vote reads one record and the code
 //! for a bin of up to [`BLOCK`] ids. About 1.9 bytes an entry instead of 4 (`docs/BENCHMARKS.md`);
 //! a region's run is found by a binary search over the block heads and decoded from there.
@@ -121,42 +123,41 @@ fn decode_block(codes: &[u8], offset: u32, first: u32, count: usize, k: u32, unt
     if count == 0 || first as u64 >= until {
         return;
     }
-    out.push(first);
+    let gaps = (count - 1).min(BLOCK - 1);
     let (end, mask) = (codes.len() as u64 * 8, (1u64 << k) - 1);
-    let low = offset as u64 * 8;
-    // The unary stream: `buf` holds `have` of its bits, from bit `upos` of the code on.
-    let mut upos = low + (count as u64 - 1) * k as u64;
-    let (mut buf, mut have) = (window(codes, upos), 57u32);
-    let mut id = first as u64;
-    for i in 0..count as u64 - 1 {
-        let mut q = 0u64;
-        loop {
-            let z = buf.trailing_zeros();
-            if z < have {
-                q += z as u64;
-                buf = (buf >> z) >> 1;
-                have -= z + 1;
-                upos += z as u64 + 1;
-                break;
+    // The ids in a block of their own, appended at the end.
+    let mut ids = [0u32; BLOCK];
+    ids[0] = first;
+    let mut n = 1;
+    // The unary stream in chunks of `CHUNK` bits from bit `upos` on, each of its ones ending a
+    // gap's unary part: the ones are found by clearing the lowest in turn, so the chain from one
+    // id to the next is a bit cleared and a sum, not a shift by a count just found. The low bits
+    // are read at their fixed places, from bit `lpos` on.
+    const CHUNK: u64 = 56;
+    let mut lpos = offset as u64 * 8;
+    let mut upos = lpos + gaps as u64 * k as u64;
+    let (mut id, mut q) = (first as u64, 0u64);
+    'stream: while upos < end && n <= gaps {
+        let mut ones = window(codes, upos) & ((1u64 << CHUNK) - 1);
+        // The bit after the last one found in this chunk.
+        let mut from = 0u64;
+        while ones != 0 {
+            let at = ones.trailing_zeros() as u64;
+            ones &= ones - 1;
+            // (A damaged code's unary part may be long; capped, it still ends the block.)
+            id += ((q + at - from).min(u32::MAX as u64) << k) | (window(codes, lpos) & mask);
+            if id >= until || n > gaps {
+                break 'stream;
             }
-            // A long unary part, or the buffer ran dry: refill past what was read.
-            q += have as u64;
-            upos += have as u64;
-            if upos > end {
-                return;
-            }
-            (buf, have) = (window(codes, upos), 57);
+            ids[n] = id as u32;
+            n += 1;
+            lpos += k as u64;
+            (q, from) = (0, at + 1);
         }
-        if have < 32 {
-            (buf, have) = (window(codes, upos), 57);
-        }
-        let r = window(codes, low + i * k as u64) & mask;
-        id += (q << k) | r;
-        if upos > end || id >= until {
-            return;
-        }
-        out.push(id as u32);
+        q += CHUNK - from;
+        upos += CHUNK;
     }
+    out.extend_from_slice(&ids[..n]);
 }
 
 /// The Rice parameter that codes `gaps` (their sum and count) in the fewest bits, near
