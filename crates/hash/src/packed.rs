@@ -125,7 +125,7 @@ fn decode_block(codes: &[u8], offset: u32, first: u32, count: usize, k: u32, unt
     }
     let gaps = (count - 1).min(BLOCK - 1);
     let (end, mask) = (codes.len() as u64 * 8, (1u64 << k) - 1);
-    // The ids in a block of their own, appended at the end.
+    // The block's ids, gathered in an array of their own and appended to `out` in one copy.
     let mut ids = [0u32; BLOCK];
     ids[0] = first;
     let mut n = 1;
