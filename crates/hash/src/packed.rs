@@ -182,6 +182,15 @@ fn span_of(run: &[u32], range: std::ops::Range<u32>) -> std::ops::Range<usize> {
 
 /// Keeps of `out[start..]` (ascending) the ids that lie in one of `ranges` (ascending, disjoint).
 fn keep_in(out: &mut Vec<u32>, start: usize, ranges: &[std::ops::Range<u32>]) {
+    if let [range] = ranges {
+        // A vote's case: the ids kept are one run, found by two binary searches and moved in
+        // one copy rather than tested one by one.
+        let Some(tail) = out.get(start..) else { return };
+        let (lo, hi) = (tail.partition_point(|&id| id < range.start), tail.partition_point(|&id| id < range.end));
+        out.copy_within(start + lo..start + hi, start);
+        out.truncate(start + hi - lo);
+        return;
+    }
     let Some(&first) = out.get(start) else { return };
     let mut k = ranges.partition_point(|r| r.end <= first);
     let mut kept = start;
@@ -598,6 +607,11 @@ mod tests {
                 p.decode_ranges(&codes, b, &ranges, &mut got);
                 let want: Vec<u32> = ids.iter().copied().filter(|i| ranges.iter().any(|r| r.contains(i))).collect();
                 prop_assert_eq!(got, want);
+                // One range, a vote's case.
+                let mut got = Vec::new();
+                p.decode_ranges(&codes, b, &ranges[..1], &mut got);
+                let want: Vec<u32> = ids.iter().copied().filter(|i| ranges[0].contains(i)).collect();
+                prop_assert_eq!(got, want);
             }
         }
 
@@ -661,6 +675,7 @@ mod tests {
                 p.decode(&codes, b, &mut got);
                 prop_assert!(got.len() <= p.entry_count());
                 p.decode_ranges(&codes, b, &[10..1_000_000, 2_000_000..3_000_000], &mut got);
+                p.decode_ranges(&codes, b, std::slice::from_ref(&(500_000..2_500_000)), &mut got);
             }
         }
     }
