@@ -844,14 +844,7 @@ impl HashIndex {
             }
         });
         TALLY.with(|t| t.set(tally));
-        // The most votes first, ties by basis id: a total order, so the answer does not depend on
-        // the order the bases got their votes in.
-        let order = |a: &Vote, b: &Vote| b.votes.cmp(&a.votes).then(a.basis.cmp(&b.basis));
-        if best.len() > cfg.max_candidates && cfg.max_candidates > 0 {
-            best.select_nth_unstable_by(cfg.max_candidates - 1, order);
-        }
-        best.truncate(cfg.max_candidates);
-        best.sort_unstable_by(order);
+        most_voted(&mut best, cfg.max_candidates);
         out.extend(best);
     }
 
@@ -948,6 +941,35 @@ struct Tally {
     local: Vec<u32>,
     /// The bases counted bucket by bucket, with their votes.
     counted: Vec<(u32, u32)>,
+}
+
+/// Keeps the `n` first of `votes` in order — the most votes first, ties by basis id: a total
+/// order, so the answer does not depend on the order the bases got their votes in — sorted.
+///
+/// On a large map thousands of bases get the few votes that chance gives, and the candidates
+/// are the hundred or so above them: a histogram of the counts finds the count of the `n`-th,
+/// and only the votes of at least that count are selected among and sorted.
+fn most_voted(votes: &mut Vec<Vote>, n: usize) {
+    let order = |a: &Vote, b: &Vote| b.votes.cmp(&a.votes).then(a.basis.cmp(&b.basis));
+    if votes.len() > n && n > 0 {
+        let top = votes.iter().map(|v| v.votes).max().unwrap_or(0);
+        let mut with = vec![0usize; top as usize + 1];
+        for v in votes.iter() {
+            with[v.votes as usize] += 1;
+        }
+        // The count of the n-th: the most the n first reach down to.
+        let (mut count, mut above) = (top as usize, 0);
+        while count > 0 && above + with[count] < n {
+            above += with[count];
+            count -= 1;
+        }
+        votes.retain(|v| v.votes as usize >= count);
+        if votes.len() > n {
+            votes.select_nth_unstable_by(n - 1, order);
+        }
+    }
+    votes.truncate(n);
+    votes.sort_unstable_by(order);
 }
 
 /// Counts a vote of the `point`-th voting eye point in a tally word (votes in the low 16 bits,
@@ -1307,6 +1329,21 @@ mod tests {
     }
 
     proptest::proptest! {
+        /// The votes kept are the first of a full sort, in its order, whatever the counts.
+        #[test]
+        fn the_most_voted_are_those_a_full_sort_puts_first(
+            counts in proptest::collection::vec(proptest::prop_oneof![2u32..5, 2u32..40, 0u32..70_000], 0..400),
+            n in 0usize..60,
+        ) {
+            let mut votes: Vec<Vote> =
+                counts.iter().enumerate().map(|(i, &votes)| Vote { basis: (i as u32).wrapping_mul(2_654_435_761), votes }).collect();
+            let mut want = votes.clone();
+            want.sort_by(|a, b| b.votes.cmp(&a.votes).then(a.basis.cmp(&b.basis)));
+            want.truncate(n);
+            most_voted(&mut votes, n);
+            proptest::prop_assert_eq!(votes, want);
+        }
+
         /// Bins whose ids span many buckets are counted bucket by bucket; the counts of at least
         /// `min_votes` are those of one pass over the bins in order.
         #[test]
