@@ -1070,26 +1070,34 @@ impl Tally {
         });
         // Each bucket counted in the same few words, which stay in the cache, then read out and
         // cleared in a second walk over the bucket.
+        // Words for every 16-bit place, so that a place indexes them with no bounds check.
         let mut local = std::mem::take(&mut self.local);
-        local.resize(1 << Self::BUCKET_BITS, 0);
+        local.resize(1 << 16, 0);
+        let words: &mut [u32; 1 << 16] = match local.as_mut_slice().try_into() {
+            Ok(words) => words,
+            Err(_) => unreachable!("resized to 2^16 words"),
+        };
         let mut start = 0;
         for (b, &end) in next.iter().enumerate() {
             let first = lo + ((b as u32) << Self::BUCKET_BITS);
             let bucket = sorted.get(start..end).unwrap_or_default();
             start = end;
-            for &place_voter in bucket {
-                let place = place_voter >> 16;
-                // Ids beyond the index are ignored, as in one pass.
-                let in_index = ((first + place) as usize) < self.marks.len();
-                if let Some(m) = local.get_mut(place as usize).filter(|_| in_index) {
-                    stamp(m, place_voter & 0xffff);
+            // Ids beyond the index are ignored, as in one pass: only buckets at its end hold any.
+            let in_index = (self.marks.len() as u64).saturating_sub(first as u64);
+            if in_index >= 1 << Self::BUCKET_BITS {
+                for &place_voter in bucket {
+                    stamp(&mut words[(place_voter >> 16) as usize], place_voter & 0xffff);
+                }
+            } else {
+                for &place_voter in bucket.iter().filter(|&&pv| ((pv >> 16) as u64) < in_index) {
+                    stamp(&mut words[(place_voter >> 16) as usize], place_voter & 0xffff);
                 }
             }
             for &place_voter in bucket {
-                let place = place_voter >> 16;
-                if let Some(m) = local.get_mut(place as usize).filter(|m| **m != 0) {
+                let m = &mut words[(place_voter >> 16) as usize];
+                if *m != 0 {
                     if *m & 0xffff >= min_votes {
-                        self.counted.push((first + place, *m & 0xffff));
+                        self.counted.push((first + (place_voter >> 16), *m & 0xffff));
                     }
                     *m = 0;
                 }
@@ -1369,8 +1377,9 @@ mod tests {
                 got.sort_unstable();
                 got
             };
+            // Ids from 299,995 on lie beyond the index, in its last bucket.
             let mut tally = Tally::default();
-            tally.prepare(300_000);
+            tally.prepare(299_995);
             tally.count_bins(&ids, &ends, &voter_ends, min_votes);
             let bucketed = drained(&mut tally);
             tally.for_each_voter_run(&ids, &ends, &voter_ends, |me, run, voter| me.count(run, voter));
