@@ -953,14 +953,15 @@ fn most_voted(votes: &mut Vec<Vote>, n: usize) {
     let order = |a: &Vote, b: &Vote| b.votes.cmp(&a.votes).then(a.basis.cmp(&b.basis));
     if votes.len() > n && n > 0 {
         let top = votes.iter().map(|v| v.votes).max().unwrap_or(0);
-        let mut with = vec![0usize; top as usize + 1];
+        // How many votes have each count; then, from the top count down, the count at which n
+        // of them are reached: the n-th's.
+        let mut with_count = vec![0usize; top as usize + 1];
         for v in votes.iter() {
-            with[v.votes as usize] += 1;
+            with_count[v.votes as usize] += 1;
         }
-        // The count of the n-th: the most the n first reach down to.
         let (mut count, mut above) = (top as usize, 0);
-        while count > 0 && above + with[count] < n {
-            above += with[count];
+        while count > 0 && above + with_count[count] < n {
+            above += with_count[count];
             count -= 1;
         }
         votes.retain(|v| v.votes as usize >= count);
