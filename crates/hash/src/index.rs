@@ -1070,8 +1070,8 @@ impl Tally {
             }
         });
         // Each bucket counted in the same few words, which stay in the cache, then read out and
-        // cleared in a second walk over the bucket.
-        // Words for every 16-bit place, so that a place indexes them with no bounds check.
+        // cleared in a second walk over the bucket: words for every 16-bit place, so that a place
+        // indexes them with no bounds check.
         let mut local = std::mem::take(&mut self.local);
         local.resize(1 << 16, 0);
         let words: &mut [u32; 1 << 16] = match local.as_mut_slice().try_into() {
@@ -1085,14 +1085,13 @@ impl Tally {
             start = end;
             // Ids beyond the index are ignored, as in one pass: only buckets at its end hold any.
             let in_index = (self.marks.len() as u64).saturating_sub(first as u64);
+            let count = |&place_voter: &u32| {
+                stamp(&mut words[(place_voter >> 16) as usize], place_voter & 0xffff);
+            };
             if in_index >= 1 << Self::BUCKET_BITS {
-                for &place_voter in bucket {
-                    stamp(&mut words[(place_voter >> 16) as usize], place_voter & 0xffff);
-                }
+                bucket.iter().for_each(count);
             } else {
-                for &place_voter in bucket.iter().filter(|&&pv| ((pv >> 16) as u64) < in_index) {
-                    stamp(&mut words[(place_voter >> 16) as usize], place_voter & 0xffff);
-                }
+                bucket.iter().filter(|&&pv| ((pv >> 16) as u64) < in_index).for_each(count);
             }
             for &place_voter in bucket {
                 let m = &mut words[(place_voter >> 16) as usize];
