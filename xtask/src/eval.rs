@@ -486,15 +486,7 @@ pub fn run(root: &Path, opts: &EvalOptions) -> Result<()> {
         100.0 * scl_med,
         100.0 * scl_p95
     ));
-    md.push_str(&format!(
-        "## Time per eye-point, one thread, features to decision ({} eye-points)\n\nmedian {:.2} ms, p95 {:.2} ms; of which corner detection median {:.2} ms.\n\n",
-        timing.n, timing.median_ms, timing.p95_ms, timing.features_median_ms
-    ));
-    md.push_str("| answer | eye-points | median ms | p95 ms |\n|---|---|---|---|\n");
-    for (status, (n, med, p95)) in &timing.by_status {
-        md.push_str(&format!("| {status} | {n} | {med:.2} | {p95:.2} |\n"));
-    }
-    md.push('\n');
+    md.push_str(&timing_section(&timing));
     let n = records.len().max(1) as f64;
     md.push_str(&format!(
         "Work per eye-point (main pass, mean): {:.0} corners, {:.2} bases voted, {:.0} bins and {:.0} index entries visited, {:.1} verifications.\n\n",
@@ -566,6 +558,26 @@ struct Timing {
     features_median_ms: f64,
     /// Per answer status (`Localization::status`): eye-points, median and p95 ms.
     by_status: BTreeMap<&'static str, (usize, f64, f64)>,
+}
+
+/// The report's section on the timing pass; a run with `--timing-eyes 0` says that it was not
+/// timed rather than print medians of nothing.
+fn timing_section(timing: &Timing) -> String {
+    let mut md = format!("## Time per eye-point, one thread, features to decision ({} eye-points)\n\n", timing.n);
+    if timing.n == 0 {
+        md.push_str("Not timed in this run (`--timing-eyes 0`).\n\n");
+        return md;
+    }
+    md.push_str(&format!(
+        "median {:.2} ms, p95 {:.2} ms; of which corner detection median {:.2} ms.\n\n",
+        timing.median_ms, timing.p95_ms, timing.features_median_ms
+    ));
+    md.push_str("| answer | eye-points | median ms | p95 ms |\n|---|---|---|---|\n");
+    for (status, (n, med, p95)) in &timing.by_status {
+        md.push_str(&format!("| {status} | {n} | {med:.2} | {p95:.2} |\n"));
+    }
+    md.push('\n');
+    md
 }
 
 fn timing_pass(wafer: &Wafer, localizer: &Localizer, n: u64) -> Result<Timing> {
@@ -1364,5 +1376,29 @@ mod tests {
         }
         truth.transform = None;
         assert_eq!(map_corners_in_view(&map, &truth, size), None);
+    }
+
+    /// A run without a timing pass says so, and prints no medians of nothing; a timed one gives
+    /// its medians and a row per answer.
+    #[test]
+    fn the_timing_section_says_when_nothing_was_timed() {
+        let untimed = Timing {
+            n: 0,
+            median_ms: f64::NAN,
+            p95_ms: f64::NAN,
+            features_median_ms: f64::NAN,
+            by_status: BTreeMap::new(),
+        };
+        let md = timing_section(&untimed);
+        assert!(md.contains("Not timed") && !md.contains("NaN"), "{md}");
+        let timed = Timing {
+            n: 2,
+            median_ms: 3.25,
+            p95_ms: 7.5,
+            features_median_ms: 0.75,
+            by_status: BTreeMap::from([("found", (2, 3.25, 7.5))]),
+        };
+        let md = timing_section(&timed);
+        assert!(md.contains("median 3.25 ms, p95 7.50 ms") && md.contains("| found | 2 | 3.25 | 7.50 |"), "{md}");
     }
 }
