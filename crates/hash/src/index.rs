@@ -437,7 +437,12 @@ pub struct VoteStats {
 pub struct VoteConfig {
     /// Feature position σ assumed for the voting regions, px. Default 0.35.
     pub feature_sigma_px: f64,
-    /// Voting-region radius in standard deviations. Default 2.5.
+    /// Voting-region radius in standard deviations. Default 1.5: a region of 2.5 (before
+    /// 2026-12-25) read half as many entries again for the same hits. A true point lands in the
+    /// narrower region less often (about 80 % of the time: an eye corner lies from its map
+    /// corner by a robust standard deviation of 0.39 px per axis, where the model's σ says
+    /// 0.49), but a true basis has votes to spare, and an accidental one loses its votes with the
+    /// region's area (`docs/BENCHMARKS.md`, "Narrower voting regions").
     pub voting_k: f64,
     /// Orientation-key tolerance, degrees. Default 4.0.
     pub orientation_tolerance_deg: f64,
@@ -453,7 +458,7 @@ pub struct VoteConfig {
 
 impl Default for VoteConfig {
     fn default() -> Self {
-        Self { feature_sigma_px: 0.35, voting_k: 2.5, orientation_tolerance_deg: 4.0, min_votes: 2, max_candidates: 5 }
+        Self { feature_sigma_px: 0.35, voting_k: 1.5, orientation_tolerance_deg: 4.0, min_votes: 2, max_candidates: 5 }
     }
 }
 
