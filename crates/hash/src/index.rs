@@ -440,9 +440,9 @@ pub struct VoteConfig {
     /// Voting-region radius in standard deviations. Default 1.5: a region of 2.5 (before
     /// 2026-12-25) read half as many entries again for the same hits. A true point lands in the
     /// narrower region less often (about 80 % of the time: an eye corner lies from its map
-    /// corner by a robust standard deviation of 0.39 px per axis, where the model's σ says
-    /// 0.49), but a true basis has votes to spare, and an accidental one loses its votes with the
-    /// region's area (`docs/BENCHMARKS.md`, "Narrower voting regions").
+    /// corner by a robust standard deviation of 0.39 px per axis, where the model's 0.35 px per
+    /// image makes 0.49), but a true basis has votes to spare, and an accidental one loses its
+    /// votes with the region's area (`docs/BENCHMARKS.md`, "Narrower voting regions").
     pub voting_k: f64,
     /// Orientation-key tolerance, degrees. Default 4.0.
     pub orientation_tolerance_deg: f64,
