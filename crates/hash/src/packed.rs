@@ -141,12 +141,12 @@ fn decode_block(codes: &[u8], offset: u32, first: u32, count: usize, k: u32, unt
         let mut ones = window(codes, upos) & ((1u64 << CHUNK) - 1);
         // The bit after the last one found in this chunk.
         let mut from = 0u64;
-        while ones != 0 {
+        while ones != 0 && n <= gaps {
             let at = ones.trailing_zeros() as u64;
             ones &= ones - 1;
             // (A damaged code's unary part may be long; capped, it still ends the block.)
             id += ((q + at - from).min(u32::MAX as u64) << k) | (window(codes, lpos) & mask);
-            if id >= until || n > gaps {
+            if id >= until {
                 break 'stream;
             }
             ids[n] = id as u32;
