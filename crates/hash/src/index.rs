@@ -840,14 +840,9 @@ impl HashIndex {
         self.view().gather(&near, Some(filter), &mut ids, &mut ends);
         stats.entries += ids.len() as u64;
         let mut tally = TALLY.with(|t| t.take());
-        tally.prepare(self.bases.len());
-        tally.count_bins(&ids, &ends, &voter_ends, cfg.min_votes);
+        tally.count_bins(&ids, &ends, &voter_ends, self.bases.len(), cfg.min_votes);
         let mut best: Vec<Vote> = Vec::new();
-        tally.drain(|basis, votes| {
-            if votes >= cfg.min_votes {
-                best.push(Vote { basis, votes });
-            }
-        });
+        tally.drain(|basis, votes| best.push(Vote { basis, votes }));
         TALLY.with(|t| t.set(tally));
         most_voted(&mut best, cfg.max_candidates);
         out.extend(best);
@@ -909,43 +904,46 @@ impl RegionFilter<'_> {
 }
 
 thread_local! {
-    /// Each thread's tally, kept between votes so that it is allocated and zeroed once (4 bytes
-    /// a basis of the largest index the thread has voted in: 1.4 MiB for the standard map,
-    /// 125 MiB for 10,000 tiles).
+    /// Each thread's tally, kept between votes so that it is allocated and zeroed once: 1 MiB
+    /// of words however large the index.
     static TALLY: std::cell::Cell<Tally> = const { std::cell::Cell::new(Tally {
-        marks: Vec::new(),
-        touched: Vec::new(),
-        bucket_starts: Vec::new(),
-        sorted: Vec::new(),
-        local: Vec::new(),
+        words: Vec::new(),
+        runs: Vec::new(),
         counted: Vec::new(),
     }) };
 }
 
-/// Votes per basis, counted in place: a word per basis holding the number of eye points that
-/// voted for it (low 16 bits) and the last of them (high 16), so that an eye point whose bins
-/// hold a basis several times votes for it once. Every word is zero between votes.
+/// Votes per basis, counted in place: a word per basis of a span of consecutive ids holding the
+/// number of eye points that voted for it (low 16 bits) and the last of them (high 16), so that
+/// an eye point whose bins hold a basis several times votes for it once. Every word is zero
+/// between votes.
 ///
-/// Against sorting the ids each vote reads (which this replaced): the same votes, a query on the
-/// standard map × 0.86 the time, on 10,000 tiles no slower, though the tally there is a random
-/// access into 125 MiB per entry read (BENCHMARKS, "Sharpening blurred eye-points, and a
-/// faster vote"). Since then, a vote whose ids span more than a core's L2 cache of words is
-/// counted in buckets of 2^16 bases, each in the same 256 KiB of words: the same votes, a query
-/// on 10,000 tiles about × 0.9 (BENCHMARKS, "Large maps' votes counted in buckets").
+/// A vote's ids are counted span by span, each span's words in the same 1 MiB (256 KiB when
+/// the ids span more than that: the largest maps' votes), which stay in a core's L2 cache.
+/// Each bin's ids ascend, so a span's are a run at the front of what is left of each bin: the
+/// bins are walked in order, each up to the span's end, and the voters come in order as they
+/// would in one pass. Against sorting the ids into buckets first, with a word per basis of the
+/// whole index (which this replaced): the same votes, 1 MiB instead of 4 bytes a basis (125 MiB
+/// at 10,000 tiles), and on 10,000 tiles 0.62 times the instructions per id read, the query
+/// about 0.95 times the time (BENCHMARKS, "The tally walks the bins span by span").
 #[derive(Default)]
 struct Tally {
-    marks: Vec<u32>,
-    /// The bases with a vote, in the order they got their first.
-    touched: Vec<u32>,
-    /// Scratch of [`Self::count_bins`], kept between votes: where each bucket starts (then ends).
-    bucket_starts: Vec<usize>,
-    /// Scratch of [`Self::count_bins`]: the ids' places in their buckets with their voters,
-    /// by bucket.
-    sorted: Vec<u32>,
-    /// Scratch of [`Self::count_bins`]: the words a bucket is counted in.
-    local: Vec<u32>,
-    /// The bases counted bucket by bucket, with their votes.
+    /// A span's words, all zero between spans.
+    words: Vec<u32>,
+    /// Scratch of [`Self::count_bins`], kept between votes: what is left of each bin.
+    runs: Vec<BinRun>,
+    /// The bases counted, with their votes.
     counted: Vec<(u32, u32)>,
+}
+
+/// What is left of a gathered bin for [`Tally::count_bins`]: its ids from `next` to `end`, the
+/// `in_span` first of them in the span being counted, and its voter (1-based).
+#[derive(Clone, Copy, Default)]
+struct BinRun {
+    next: usize,
+    end: usize,
+    in_span: usize,
+    voter: u32,
 }
 
 /// Keeps the `n` first of `votes` in order — the most votes first, ties by basis id: a total
@@ -979,15 +977,12 @@ fn most_voted(votes: &mut Vec<Vote>, n: usize) {
 }
 
 /// Counts a vote of the `point`-th voting eye point in a tally word (votes in the low 16 bits,
-/// the last voter in the high 16), unless that point has voted there already. True when the
-/// word was clear before.
+/// the last voter in the high 16), unless that point has voted there already.
 #[inline]
-fn stamp(m: &mut u32, point: u32) -> bool {
-    let clear = *m == 0;
+fn stamp(m: &mut u32, point: u32) {
     if *m >> 16 != point {
         *m = (point << 16) | ((*m & 0xffff) + 1);
     }
-    clear
 }
 
 impl Tally {
@@ -996,155 +991,85 @@ impl Tally {
     /// is not counted.)
     const MAX_VOTERS: u32 = u16::MAX as u32;
 
-    /// log2 of the bases a bucket of [`Self::count_bins`] spans: 2^16 tally words, 256 KiB,
-    /// a quarter of a core's L2 cache on this project's machine.
-    const BUCKET_BITS: u32 = 16;
+    /// log2 of the ids a span of [`Self::count_bins`] covers when the vote's ids fit in one:
+    /// 2^18 words, 1 MiB, a core's L2 cache on this project's machine.
+    const ONE_SPAN_BITS: u32 = 18;
 
-    /// An id's word within its bucket. (A place in a bucket and a voter share a word in
-    /// [`Self::count_bins`]: 16 bits each.)
-    const BUCKET_MASK: u32 = {
-        assert!(Self::BUCKET_BITS <= 16);
-        (1 << Self::BUCKET_BITS) - 1
-    };
+    /// log2 of the ids a span covers when the vote's need several: 2^16 words, 256 KiB, a
+    /// quarter of the L2 cache, which leaves room for the bins' ids streaming past.
+    const SPAN_BITS: u32 = 16;
 
-    /// log2 of the span of bases whose tally words a core's L2 cache holds (2^18 words, 1 MiB):
-    /// ids within it are counted in one pass.
-    const SPAN_IN_CACHE_BITS: u32 = 18;
-
-    /// Makes room for `bases` bases.
-    fn prepare(&mut self, bases: usize) {
-        if self.marks.len() < bases {
-            self.marks.resize(bases, 0);
-        }
-    }
-
-    /// Counts one vote of the `point`-th voting eye point (1-based, ≤ [`Self::MAX_VOTERS`]) for
-    /// each basis in `ids`.
-    fn count(&mut self, ids: &[u32], point: u32) {
-        for &id in ids {
-            let Some(m) = self.marks.get_mut(id as usize) else { continue };
-            if stamp(m, point) {
-                self.touched.push(id);
-            }
-        }
-    }
-
-    /// Counts the votes of gathered bins: bin `n`'s ids are `ids[ends[n - 1]..ends[n]]`, and
-    /// the bins of voter `v` (0-based) end where `voter_ends[v]` says. Bases counted bucket by
-    /// bucket are kept only with `min_votes` votes or more (on a large map most have one, and
-    /// [`Self::drain`] would hand them out only to be dropped).
-    ///
-    /// When the ids span more tally words than a core's L2 cache holds
-    /// ([`Self::SPAN_IN_CACHE_BITS`]), they are first sorted into buckets of
-    /// [`Self::BUCKET_BITS`], stably, and counted bucket by bucket: each id is then a cache hit
-    /// where it would be a miss. Within a bucket the ids keep their
-    /// order, so the voters still come in order and every count is what the one pass gives.
-    fn count_bins(&mut self, ids: &[u32], ends: &[u32], voter_ends: &[usize], min_votes: u32) {
+    /// Counts the votes of gathered bins: bin `n`'s ids are `ids[ends[n − 1]..ends[n]]`,
+    /// ascending, and the bins of voter `v` (0-based) end where `voter_ends[v]` says. Ids from
+    /// `bases` on are not counted, nor a bin's ids after one out of order. Only the bases with
+    /// `min_votes` votes or more are kept (on a large map most have one).
+    fn count_bins(&mut self, ids: &[u32], ends: &[u32], voter_ends: &[usize], bases: usize, min_votes: u32) {
         // Ids past the last bin's end belong to no bin.
         let ids = &ids[..ends.last().map_or(0, |&e| (e as usize).min(ids.len()))];
         let (lo, hi) = ids.iter().fold((u32::MAX, 0), |(lo, hi), &id| (lo.min(id), hi.max(id)));
-        if lo > hi || hi - lo < 1 << Self::SPAN_IN_CACHE_BITS {
-            self.for_each_voter_run(ids, ends, voter_ends, |me, run, voter| me.count(run, voter));
+        let end = (hi as u64 + 1).min(bases as u64);
+        if lo as u64 >= end {
             return;
         }
-        let buckets = ((hi - lo) >> Self::BUCKET_BITS) as usize + 1;
-        let bucket_of = |id: u32| ((id - lo) >> Self::BUCKET_BITS) as usize;
-        // Where each bucket starts: its ids counted, then summed over the buckets before it.
-        let mut next = std::mem::take(&mut self.bucket_starts);
-        next.clear();
-        next.resize(buckets, 0);
-        for &id in ids {
-            next[bucket_of(id)] += 1;
-        }
-        let mut total = 0;
-        for n in next.iter_mut() {
-            (*n, total) = (total, total + *n);
-        }
-        // Each id's place in its bucket (high 16 bits) with its voter (low 16), at its bucket's
-        // next free slot: four bytes an id. Then `next[b]` is where bucket `b` ends.
-        let mut sorted = std::mem::take(&mut self.sorted);
-        sorted.clear();
-        sorted.resize(ids.len(), 0);
-        self.for_each_voter_run(ids, ends, voter_ends, |_, run, voter| {
-            for &id in run {
-                let slot = &mut next[bucket_of(id)];
-                if let Some(s) = sorted.get_mut(*slot) {
-                    *s = ((id - lo) & Self::BUCKET_MASK) << 16 | voter;
-                }
-                *slot += 1;
-            }
-        });
-        // Each bucket counted in the same few words, which stay in the cache, then read out and
-        // cleared in a second walk over the bucket: words for every 16-bit place, so that a place
-        // indexes them with no bounds check.
-        let mut local = std::mem::take(&mut self.local);
-        local.resize(1 << 16, 0);
-        let words: &mut [u32; 1 << 16] = match local.as_mut_slice().try_into() {
-            Ok(words) => words,
-            Err(_) => unreachable!("resized to 2^16 words"),
-        };
-        let mut start = 0;
-        for (b, &end) in next.iter().enumerate() {
-            let first = lo + ((b as u32) << Self::BUCKET_BITS);
-            let bucket = sorted.get(start..end).unwrap_or_default();
-            start = end;
-            // Ids beyond the index are ignored, as in one pass: only buckets at its end hold any.
-            let in_index = (self.marks.len() as u64).saturating_sub(first as u64);
-            let count = |&place_voter: &u32| {
-                stamp(&mut words[(place_voter >> 16) as usize], place_voter & 0xffff);
-            };
-            if in_index >= 1 << Self::BUCKET_BITS {
-                bucket.iter().for_each(count);
-            } else {
-                bucket.iter().filter(|&&pv| ((pv >> 16) as u64) < in_index).for_each(count);
-            }
-            for &place_voter in bucket {
-                let m = &mut words[(place_voter >> 16) as usize];
-                if *m != 0 {
-                    if *m & 0xffff >= min_votes {
-                        self.counted.push((first + (place_voter >> 16), *m & 0xffff));
-                    }
-                    *m = 0;
-                }
-            }
-        }
-        self.local = local;
-        self.bucket_starts = next;
-        self.sorted = sorted;
-    }
-
-    /// Hands `f` each gathered bin's ids with its voter (1-based), in order.
-    fn for_each_voter_run(
-        &mut self,
-        ids: &[u32],
-        ends: &[u32],
-        voter_ends: &[usize],
-        mut f: impl FnMut(&mut Self, &[u32], u32),
-    ) {
+        let bits = if end - lo as u64 <= 1 << Self::ONE_SPAN_BITS { Self::ONE_SPAN_BITS } else { Self::SPAN_BITS };
+        let mut runs = std::mem::take(&mut self.runs);
+        runs.clear();
         let (mut voter, mut start) = (0, 0);
-        for (n, &end) in ends.iter().enumerate() {
-            while voter_ends.get(voter).is_some_and(|&e| e <= n) {
+        for (n, &e) in ends.iter().enumerate() {
+            while voter_ends.get(voter).is_some_and(|&v| v <= n) {
                 voter += 1;
             }
-            let end = (end as usize).clamp(start, ids.len());
-            f(self, ids.get(start..end).unwrap_or_default(), voter as u32 + 1);
-            start = end;
+            let e = (e as usize).clamp(start, ids.len());
+            runs.push(BinRun { next: start, end: e, in_span: 0, voter: voter as u32 + 1 });
+            start = e;
         }
+        self.words.resize(1 << Self::ONE_SPAN_BITS, 0);
+        let Ok(words) = <&mut [u32; 1 << Self::ONE_SPAN_BITS]>::try_from(self.words.as_mut_slice()) else {
+            unreachable!("resized to a span's words")
+        };
+        const MASK: u32 = (1 << Tally::ONE_SPAN_BITS) - 1;
+        let counted = &mut self.counted;
+        let mut first = lo as u64;
+        while first < end {
+            let limit = (first + (1 << bits)).min(end);
+            // An id's place in the span, which holds the ids with a place below `span` (and an id
+            // before the span, out of order, none): the mask only spares the bounds check.
+            let (base, span) = (first as u32, (limit - first) as u32);
+            // Each bin's run of ids in the span, counted in turn; then the same runs again, each
+            // counted basis read out at its first id and its word cleared.
+            for run in runs.iter_mut() {
+                let mut n = 0;
+                for &id in ids.get(run.next..run.end).unwrap_or_default() {
+                    let place = id.wrapping_sub(base);
+                    if place >= span {
+                        break;
+                    }
+                    stamp(&mut words[(place & MASK) as usize], run.voter);
+                    n += 1;
+                }
+                run.in_span = n;
+            }
+            for run in runs.iter_mut() {
+                for &id in ids.get(run.next..run.next + run.in_span).unwrap_or_default() {
+                    let m = &mut words[(id.wrapping_sub(base) & MASK) as usize];
+                    let votes = *m & 0xffff;
+                    *m = 0;
+                    if votes >= min_votes.max(1) {
+                        counted.push((id, votes));
+                    }
+                }
+                run.next += run.in_span;
+            }
+            first = limit;
+        }
+        self.runs = runs;
     }
 
-    /// Hands each basis with a vote and its count to `f` (of those counted bucket by bucket,
-    /// only the ones [`Self::count_bins`] kept), and clears the tally.
+    /// Hands each basis counted with its votes to `f`, and clears the list.
     fn drain(&mut self, mut f: impl FnMut(u32, u32)) {
         for (id, votes) in self.counted.drain(..) {
             f(id, votes);
         }
-        for &id in &self.touched {
-            if let Some(m) = self.marks.get_mut(id as usize) {
-                f(id, *m & 0xffff);
-                *m = 0;
-            }
-        }
-        self.touched.clear();
     }
 }
 
@@ -1320,25 +1245,52 @@ mod tests {
         assert!(left_out > read / 10, "{left_out} bases left out, {read} read");
     }
 
-    #[test]
-    fn a_tally_counts_each_eye_point_once_per_basis_and_is_clear_after_draining() {
-        let mut tally = Tally::default();
-        tally.prepare(10);
-        // Point 1's bins hold basis 3 three times and basis 7 once; point 2's hold 3 and 9.
-        tally.count(&[3, 7, 3], 1);
-        tally.count(&[3], 1);
-        tally.count(&[9, 3], 2);
+    /// The bases of `bins` (voter `v`'s bins ending at `voter_ends[v]`) with at least
+    /// `min_votes` voters among those below `bases`, counted the plain way: a set of voters per
+    /// basis.
+    fn votes_by_sets(bins: &[Vec<u32>], voter_ends: &[usize], bases: u32, min_votes: u32) -> Vec<(u32, u32)> {
+        let mut voters: std::collections::BTreeMap<u32, std::collections::BTreeSet<usize>> = Default::default();
+        for (n, bin) in bins.iter().enumerate() {
+            let voter = voter_ends.iter().take_while(|&&e| e <= n).count();
+            for &id in bin.iter().filter(|&&id| id < bases) {
+                voters.entry(id).or_default().insert(voter);
+            }
+        }
+        voters.into_iter().map(|(id, v)| (id, v.len() as u32)).filter(|&(_, v)| v >= min_votes).collect()
+    }
+
+    /// `bins` laid out as a vote gathers them, counted by a tally, its counts sorted by basis.
+    fn tallied(
+        tally: &mut Tally,
+        bins: &[Vec<u32>],
+        voter_ends: &[usize],
+        bases: u32,
+        min_votes: u32,
+    ) -> Vec<(u32, u32)> {
+        let (mut ids, mut ends) = (Vec::new(), Vec::new());
+        for b in bins {
+            ids.extend_from_slice(b);
+            ends.push(ids.len() as u32);
+        }
+        tally.count_bins(&ids, &ends, voter_ends, bases as usize, min_votes);
         let mut got = Vec::new();
         tally.drain(|b, v| got.push((b, v)));
         got.sort_unstable();
-        assert_eq!(got, vec![(3, 2), (7, 1), (9, 1)]);
-        assert!(tally.marks.iter().all(|&m| m == 0) && tally.touched.is_empty());
-        // Reused for a larger index, it starts from nothing; ids beyond it are ignored.
-        tally.prepare(20);
-        tally.count(&[15, 3, 99], 1);
-        let mut got = Vec::new();
-        tally.drain(|b, v| got.push((b, v)));
-        assert_eq!(got, vec![(15, 1), (3, 1)]);
+        got
+    }
+
+    #[test]
+    fn a_tally_counts_each_eye_point_once_per_basis_and_is_clear_after_draining() {
+        let mut tally = Tally::default();
+        // Point 1's bins hold basis 3 twice and basis 7 once; point 2's hold 3 and 9.
+        let bins = vec![vec![3, 3, 7], vec![3], vec![3, 9]];
+        assert_eq!(tallied(&mut tally, &bins, &[2, 3], 10, 0), vec![(3, 2), (7, 1), (9, 1)]);
+        assert!(tally.words.iter().all(|&m| m == 0) && tally.counted.is_empty());
+        // Reused, it starts from nothing; ids beyond the index are ignored, and so are a bin's
+        // ids after one out of order.
+        assert_eq!(tallied(&mut tally, &[vec![3, 15, 99]], &[1], 20, 0), vec![(3, 1), (15, 1)]);
+        assert_eq!(tallied(&mut tally, &[vec![3, 300_000, 15]], &[1], 400_000, 0), vec![(3, 1), (300_000, 1)]);
+        assert!(tally.words.iter().all(|&m| m == 0));
     }
 
     proptest::proptest! {
@@ -1357,10 +1309,10 @@ mod tests {
             proptest::prop_assert_eq!(votes, want);
         }
 
-        /// Bins whose ids span many buckets are counted bucket by bucket; the counts of at least
-        /// `min_votes` are those of one pass over the bins in order.
+        /// Bins whose ids span more than one span of words are counted span by span; the
+        /// counts of at least `min_votes` are those a set of voters per basis gives.
         #[test]
-        fn a_tally_counted_in_buckets_gives_the_counts_of_one_pass(
+        fn a_tally_counted_span_by_span_gives_the_counts_of_sets_of_voters(
             bins in proptest::collection::vec(
                 proptest::collection::vec(proptest::prop_oneof![0u32..40, 0u32..300_000, 299_990u32..300_000], 0..30),
                 0..60,
@@ -1368,29 +1320,16 @@ mod tests {
             voters in proptest::collection::vec(0usize..6, 0..60),
             min_votes in 0u32..4,
         ) {
-            let (mut ids, mut ends) = (Vec::new(), Vec::new());
-            for b in &bins {
-                ids.extend_from_slice(b);
-                ends.push(ids.len() as u32);
-            }
+            // Each bin's ids ascend, as a vote gathers them.
+            let bins: Vec<Vec<u32>> = bins.into_iter().map(|mut b| { b.sort_unstable(); b }).collect();
             // Each voter's bins end where the running sum of its bin count says.
             let mut voter_ends: Vec<usize> = voters.iter().scan(0, |e, &n| { *e = (*e + n).min(bins.len()); Some(*e) }).collect();
             voter_ends.push(bins.len());
-            let drained = |tally: &mut Tally| {
-                let mut got = Vec::new();
-                tally.drain(|b, v| if v >= min_votes { got.push((b, v)) });
-                got.sort_unstable();
-                got
-            };
-            // Ids from 299,995 on lie beyond the index, in its last bucket.
+            // Ids from 299,995 on lie beyond the index, in its last span.
             let mut tally = Tally::default();
-            tally.prepare(299_995);
-            tally.count_bins(&ids, &ends, &voter_ends, min_votes);
-            let bucketed = drained(&mut tally);
-            tally.for_each_voter_run(&ids, &ends, &voter_ends, |me, run, voter| me.count(run, voter));
-            let one_pass = drained(&mut tally);
-            proptest::prop_assert_eq!(bucketed, one_pass);
-            proptest::prop_assert!(tally.marks.iter().all(|&m| m == 0));
+            let got = tallied(&mut tally, &bins, &voter_ends, 299_995, min_votes);
+            proptest::prop_assert_eq!(got, votes_by_sets(&bins, &voter_ends, 299_995, min_votes));
+            proptest::prop_assert!(tally.words.iter().all(|&m| m == 0));
         }
     }
 
