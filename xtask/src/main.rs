@@ -90,8 +90,9 @@ enum Task {
         /// the whole standard run within 5 minutes on this 2-core machine.
         #[arg(long, default_value_t = 400)]
         side_eyes: u64,
-        /// Eye-points timed one by one on one thread (default 500; with --baseline ngc, 30 per case;
-        /// with --incremental, 100; with --track, 100 timed absolutely beside the scan).
+        /// Eye-points timed one by one on one thread (default 500; with --baseline ngc, the NGC
+        /// calls timed, 30 per case, waferloc being timed on all of a case's eye-points; with
+        /// --incremental, 100; with --track, 100 timed absolutely beside the scan).
         #[arg(long)]
         timing_eyes: Option<u64>,
         /// The CI regression run: 1,000 eye-points, no side studies, and fail outside the gates

@@ -256,8 +256,9 @@ pub fn run(root: &Path, seed: u64, map_size: (u32, u32), eyes: u64, timing_eyes:
          translation by FFT (`xtask/src/ngc.rs`; map spectrum and window sums prepared in {ngc_build_s:.1} s; a \
          match needs a peak ≥ {MIN_PEAK} with no translation more than {DISTINCT_PX} px away scoring ≥ {:.0} % of \
          it). The same {eyes} eye-points per case (10 % off the map) go to both; rates over all of them, times \
-         are medians over the first {timing_eyes}, each eye-point timed one by one on one thread in passes of one \
-         method at a time, {TIMING_ROUNDS} passes of each, alternating, in the same run.\n\n\
+         are medians, each eye-point timed one by one on one thread in passes of one method at a time, \
+         {TIMING_ROUNDS} passes of each, alternating, in the same run: waferloc's over all {eyes} (its time varies \
+         with the view), NGC's over the first {timing_eyes} (its transforms are the same for every view).\n\n\
          | eye-points | method | hit (of locatable) | false alarms | miss | time median ms | NGC time / waferloc time |\n\
          |---|---|---|---|---|---|---|\n",
         report::today(),
@@ -281,12 +282,17 @@ pub fn run(root: &Path, seed: u64, map_size: (u32, u32), eyes: u64, timing_eyes:
             })
             .collect::<Result<_>>()?;
         bar.finish_and_clear();
-        let timed: Vec<(GrayImage, Vec<f32>)> = (0..timing_eyes.min(eyes))
+        // waferloc's time varies with the view (a hit stops early, a miss tries every basis),
+        // NGC's does not (the same transforms for every view): waferloc is timed on all the
+        // case's eye-points, so that its median is not that of a small sample of views, and NGC
+        // on the first `timing_eyes` of them.
+        let timed: Vec<(GrayImage, Vec<f32>)> = (0..eyes)
             .map(|i| {
                 let e = wafer.eye_point(i);
                 GrayImage::from_u8(e.width, e.height, &e.pixels).map(|g| (g, grey(&e.pixels)))
             })
             .collect::<Result<_, _>>()?;
+        let ngc_timed = &timed[..(timing_eyes as usize).min(timed.len())];
         let localize_ms = |img: &GrayImage| -> Result<f64> {
             let t = Instant::now();
             std::hint::black_box(localizer.localize(img)?);
@@ -305,16 +311,17 @@ pub fn run(root: &Path, seed: u64, map_size: (u32, u32), eyes: u64, timing_eyes:
             for (img, _) in &timed {
                 ms_w.push(localize_ms(img)?);
             }
-            ms_n.extend(timed.iter().map(|(_, g)| locate_ms(g)));
+            ms_n.extend(ngc_timed.iter().map(|(_, g)| locate_ms(g)));
         }
         // And waferloc right after each NGC call, as they came one after the other before: NGC's
         // transforms stream the map's whole spectrum (hundreds of MB) through the caches, so the
         // query starts with its index out of them.
-        for (img, g) in &timed {
+        for (img, g) in ngc_timed {
             locate_ms(g);
             ms_cold.push(localize_ms(img)?);
         }
         let (med_w, med_n) = (quantile(&mut ms_w, 0.5), quantile(&mut ms_n, 0.5));
+        let (ngc_lo, ngc_hi) = (quantile(&mut ms_n, 0.05), quantile(&mut ms_n, 0.95));
         let med_cold = quantile(&mut ms_cold, 0.5);
         let locatable = pairs.iter().filter(|p| p.truth.locatable()).count();
         let count = |f: &dyn Fn(&Pair) -> bool| pairs.iter().filter(|p| f(p)).count();
@@ -336,10 +343,13 @@ pub fn run(root: &Path, seed: u64, map_size: (u32, u32), eyes: u64, timing_eyes:
         let ngc_failed: Vec<&Pair> = pairs.iter().filter(|p| p.truth.locatable() && p.ngc != Outcome::Hit).collect();
         let rescued = ngc_failed.iter().filter(|p| p.waferloc == Outcome::Hit).count();
         notes.push_str(&format!(
-            "- {name}: of the {} locatable eye-points NGC did not hit, waferloc hit {}. Timed right after each NGC \
-             call, its caches cold, waferloc took {med_cold:.2} ms (× {:.1}).\n",
+            "- {name}: of the {} locatable eye-points NGC did not hit, waferloc hit {}. NGC's {} timed calls took \
+             {ngc_lo:.1} to {ngc_hi:.1} ms (5th to 95th percentile). Timed right after each NGC call on its {} \
+             eye-points, its caches cold, waferloc took {med_cold:.2} ms (× {:.1}).\n",
             ngc_failed.len(),
             rate(rescued, ngc_failed.len()),
+            ms_n.len(),
+            ngc_timed.len(),
             med_n / med_cold
         ));
     }
