@@ -1121,7 +1121,7 @@ pub fn diagnose(opts: &EvalOptions, n: u64) -> Result<()> {
                 }
                 d.true_bases += 1;
                 let (mut voted, mut candidate) = (false, false);
-                for order in [(e1, e2), (e2, e1)] {
+                for order in waferloc_hash::HashIndex::vote_orders(&corners, (e1, e2)) {
                     let mut votes = Vec::new();
                     index.vote(&corners, order, None, &wide, &mut VoteStats::default(), &mut votes);
                     let (q1, q2) = (to_map(&corners[order.0]), to_map(&corners[order.1]));

@@ -8,8 +8,8 @@ use waferloc_features::Corner;
 use waferloc_quadtree::{Region, ZGrid, ZRanges};
 
 use crate::key::{
-    corner_class, orientation_key, voting_sigma, wrap_quarter, BasisFrame, BasisKeys, Binning, KeySpace, BASIS_CLASSES,
-    CORNER_CLASSES,
+    corner_class, keyed_orders, orientation_key, voting_sigma, wrap_quarter, BasisFrame, BasisKeys, Binning, KeySpace,
+    BASIS_CLASSES, CORNER_CLASSES,
 };
 use crate::packed::{BinsView, PackedBins, PlainBins};
 use crate::HashError;
@@ -330,7 +330,8 @@ impl IndexConfig {
     }
 }
 
-/// A stored basis: two map features, `p1 < p2`.
+/// A stored basis: two map features, from `p1` to `p2` the way round its keys are computed
+/// ([`keyed_orders`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
 pub struct Basis {
@@ -561,9 +562,14 @@ impl HashIndex {
                 if j as usize <= i || !in_bases[j as usize] {
                     return;
                 }
-                let Ok(k) = config.stored_keys(&features[i], &features[j as usize]) else { return };
+                // One way round: the way a vote from the eye reads it.
+                let (p1, p2) = match keyed_orders(&features[i], &features[j as usize]) {
+                    [false, true] => (j, i as u32),
+                    _ => (i as u32, j),
+                };
+                let Ok(k) = config.stored_keys(&features[p1 as usize], &features[p2 as usize]) else { return };
                 let group = config.group(k.class, config.length_band(k.frame.length));
-                bases.push((group, grid.key(k.frame.midpoint()), Basis { p1: i as u32, p2: j }));
+                bases.push((group, grid.key(k.frame.midpoint()), Basis { p1, p2 }));
             });
         }
         bases.sort_unstable_by_key(|b| (b.0, b.1, b.2.p1, b.2.p2));
@@ -846,6 +852,18 @@ impl HashIndex {
         TALLY.with(|t| t.set(tally));
         most_voted(&mut best, cfg.max_candidates);
         out.extend(best);
+    }
+
+    /// The ways round the eye basis between corners `e1` and `e2` votes: those its counterpart
+    /// may be stored in ([`keyed_orders`]), one for most bases, both for one that is its own
+    /// reverse. (A vote the other way round reads bases the eye basis cannot be: it can only
+    /// find accidents.)
+    pub fn vote_orders(eye: &[Corner], (e1, e2): (usize, usize)) -> impl Iterator<Item = (usize, usize)> {
+        let keyed = match (eye.get(e1), eye.get(e2)) {
+            (Some(c1), Some(c2)) => keyed_orders(c1, c2),
+            _ => [false, false],
+        };
+        [(e1, e2), (e2, e1)].into_iter().zip(keyed).filter_map(|(order, k)| k.then_some(order))
     }
 
     /// Whether the orientation key of the eye basis is far enough from axis-aligned that its map
@@ -1133,9 +1151,15 @@ mod tests {
         let map = l_corners(0.3, 900, 11);
         let index = HashIndex::build(&map, 600.0, 600.0, IndexConfig::default()).unwrap();
         let bands = index.config.length_bands as usize;
-        let classes_used =
-            (0..BASIS_CLASSES).filter(|c| index.group_starts[(c + 1) * bands] > index.group_starts[c * bands]);
-        assert!(classes_used.count() >= 12, "{:?}", index.group_starts);
+        let classes_used: Vec<usize> = (0..BASIS_CLASSES)
+            .filter(|c| index.group_starts[(c + 1) * bands] > index.group_starts[c * bands])
+            .collect();
+        // Of the 16 classes of two L-corners, the 10 that are no larger than their reverse's:
+        // each basis is stored the way round of the smaller.
+        let n = CORNER_CLASSES as usize;
+        let reverse = |c: usize| (c % n + 2) % 4 * n + (c / n + 2) % 4;
+        assert_eq!(classes_used.len(), 10, "{:?}", index.group_starts);
+        assert!(classes_used.iter().all(|&c| c <= reverse(c)), "{classes_used:?}");
         let eye = seen(&map, 0.9, 1.1);
         let cfg = VoteConfig::default();
         let near = |a: [f64; 2], b: [f32; 2]| (a[0] - b[0] as f64).hypot(a[1] - b[1] as f64) < 1e-3;
@@ -1154,7 +1178,7 @@ mod tests {
                     })
                 };
                 let mut best = Vec::new();
-                for order in [(i, j), (j, i)] {
+                for order in HashIndex::vote_orders(&eye, (i, j)) {
                     let mut votes = Vec::new();
                     index.vote(&eye, order, None, &cfg, &mut VoteStats::default(), &mut votes);
                     best.extend(votes.first().copied());
@@ -1167,7 +1191,7 @@ mod tests {
                 let region = Region::new(mid[0] - 50.0, mid[1] - 50.0, mid[0] + 50.0, mid[1] + 50.0);
                 let filter = index.region_filter(&region);
                 let every = VoteConfig { min_votes: 1, max_candidates: usize::MAX, ..cfg.clone() };
-                for order in [(i, j), (j, i)] {
+                for order in HashIndex::vote_orders(&eye, (i, j)) {
                     let (mut all, mut regional) = (Vec::new(), Vec::new());
                     index.vote(&eye, order, None, &every, &mut VoteStats::default(), &mut all);
                     index.vote(&eye, order, Some(&filter), &every, &mut VoteStats::default(), &mut regional);
@@ -1359,7 +1383,8 @@ mod tests {
         }
     }
 
-    /// The index stores a basis for exactly the pairs `stored_basis` admits, once each, and
+    /// The index stores a basis for exactly the pairs `stored_basis` admits, once each and the
+    /// way round its class says, and
     /// `stored_basis` names why the others are left out: corners at odd angles, pairs too close
     /// or too far, and pairs along the layout's axes all occur among these corners.
     #[test]
@@ -1378,7 +1403,10 @@ mod tests {
         }
         let config = IndexConfig::default();
         let index = HashIndex::build(&corners, 600.0, 600.0, config.clone()).unwrap();
-        let mut stored: Vec<(u32, u32)> = index.bases.iter().map(|b| (b.p1, b.p2)).collect();
+        // Each one way round, the way a vote reads it.
+        let keyed = |b: &Basis| keyed_orders(&corners[b.p1 as usize], &corners[b.p2 as usize])[0];
+        assert!(index.bases.iter().all(keyed));
+        let mut stored: Vec<(u32, u32)> = index.bases.iter().map(|b| (b.p1.min(b.p2), b.p1.max(b.p2))).collect();
         stored.sort_unstable();
         let mut admitted = Vec::new();
         let mut why = std::collections::BTreeMap::new();

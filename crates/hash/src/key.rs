@@ -94,6 +94,34 @@ impl BasisKeys {
     }
 }
 
+/// The ways round the index keys a basis between corners `a` and `b`: `[a → b, b → a]`.
+///
+/// Turned round, a basis's direction turns by 180°, so each corner opens into the quadrant
+/// opposite the one it opened into ([`corner_class`] + 2 mod 4) and the two swap: the basis's
+/// class ([`basis_class`]) becomes another, unless it is its own reverse's (corners opening
+/// into opposite quadrants). The index stores each basis one way round, the way of the smaller
+/// class, so that a vote from an eye basis whose classes are the map's reads its counterpart
+/// one way round, not both. When the classes are equal either way may be the stored one, and
+/// both are keyed. Two corners that coincide are keyed neither way.
+///
+/// ```
+/// use waferloc_features::Corner;
+/// use waferloc_hash::key::keyed_orders;
+/// let l = |x: f32, bisector: f32| Corner { x, y: 10.0, strength: 1.0, orientation: 0.0, bisector };
+/// let quarter = std::f32::consts::FRAC_PI_2;
+/// // Both open the same way (up-right): class (0, 0) from the first, (2, 2) turned round.
+/// assert_eq!(keyed_orders(&l(0.0, 0.785), &l(60.0, 0.785)), [true, false]);
+/// assert_eq!(keyed_orders(&l(60.0, 0.785), &l(0.0, 0.785)), [false, true]);
+/// // Opening into opposite quadrants, the basis is its own reverse: both ways.
+/// assert_eq!(keyed_orders(&l(0.0, 0.785), &l(60.0, 0.785 + 2.0 * quarter)), [true, true]);
+/// ```
+pub fn keyed_orders(a: &Corner, b: &Corner) -> [bool; 2] {
+    match (BasisKeys::of(a, b), BasisKeys::of(b, a)) {
+        (Some(ab), Some(ba)) => [ab.class <= ba.class, ba.class <= ab.class],
+        _ => [false, false],
+    }
+}
+
 /// The mean of two orientations modulo 90° (on the circle of quadrupled angles).
 pub fn mean_orientation(o1: f64, o2: f64) -> f64 {
     let (s, c) = ((4.0 * o1).sin() + (4.0 * o2).sin(), (4.0 * o1).cos() + (4.0 * o2).cos());

@@ -5,7 +5,7 @@ use waferloc_features::{
     blur_sigma_px, blur_sigma_px_of, deconvolve, detect_corners, edge_samples, edge_samples_of, Corner, DetectorConfig,
     EdgeConfig, EdgeRaster, GrayImage, SmoothedGradient,
 };
-use waferloc_hash::{select_bases, Vote, VoteConfig, VoteStats};
+use waferloc_hash::{select_bases, HashIndex, Vote, VoteConfig, VoteStats};
 use waferloc_quadtree::Region;
 use waferloc_verify::{
     chance_log10, explained, fit_precision, holes, local_chance_rate, model_chance_rate, verify, Coverage, EyeFeatures,
@@ -37,7 +37,8 @@ pub struct LocalizerConfig {
     pub vote: VoteConfig,
     /// Verification.
     pub verify: VerifyConfig,
-    /// Bases tried, at most (1–8 in the paper's sense; each is voted in both orders). Default 8.
+    /// Bases tried, at most (1–8 in the paper's sense; each is voted the way round the index
+    /// stores its counterpart, both ways when its class is its own reverse's). Default 8.
     pub max_bases: usize,
     /// Accept a pose when log10 of its expected number of false alarms is at most this.
     /// Default −30: the Binomial chance model is optimistic on Manhattan layouts, whose
@@ -737,7 +738,7 @@ impl<'m> Localizer<'m> {
         let mut any_candidate = false;
         for (k, &(e1, e2)) in bases.iter().enumerate() {
             trace.bases_tried = k + 1;
-            for order in [(e1, e2), (e2, e1)] {
+            for order in HashIndex::vote_orders(&corners, (e1, e2)) {
                 votes.clear();
                 pending.clear();
                 // The candidate whose pose lays the most edge samples on the map's edges.

@@ -27,7 +27,7 @@ use crate::map::WaferMap;
 /// The first eight bytes of every map file.
 pub const MAGIC: [u8; 8] = *b"WFLOCMAP";
 /// The format version this build reads and writes.
-pub const FORMAT_VERSION: u32 = 9;
+pub const FORMAT_VERSION: u32 = 10;
 const HEADER: usize = 8 + 4 + 8 + 4;
 
 /// What can go wrong reading or writing a map file. Every variant names the file.
@@ -369,8 +369,8 @@ mod tests {
         check(&bytes[..bytes.len() / 2], "truncated");
         check(&bytes[..HEADER - 3], "truncated");
         let mut v = bytes.clone();
-        v[8] = 10;
-        check(&v, "version 10");
+        v[8] = 11;
+        check(&v, "version 11");
         let mut v = bytes.clone();
         let last = v.len() - 1;
         v[last] ^= 0x40;
