@@ -172,14 +172,24 @@ pub(crate) fn recurring_shifts(
     // The histogram only finds where to look: a sample of `from` does as well, at a bounded cost.
     let step = from.len().div_ceil(SAMPLE).max(1);
     let sample: Vec<[f64; 2]> = from.iter().step_by(step).copied().collect();
+    // A cluster of at least `min_count` pairs puts a ninth of them in one of its 3 × 3 bins: the
+    // bins that reach that ninth are noted as they do, and only they are looked at after.
+    let min_count = (min_fraction * sample.len() as f64).ceil() as u32;
+    let ninth = min_count.max(1).div_ceil(9);
+    let mut full: Vec<(usize, usize)> = Vec::new();
     for m in &sample {
         for q in to.runs_around(*m, reach).flatten() {
             let d = [q[0] - m[0], q[1] - m[1]];
             if d[0] * d[0] + d[1] * d[1] > reach * reach {
                 continue;
             }
-            let (i, j) = ((d[0] / BIN_PX).round() as i64 + half, (d[1] / BIN_PX).round() as i64 + half);
-            hist[j as usize * side + i as usize] += 1;
+            let (i, j) =
+                (((d[0] / BIN_PX).round() as i64 + half) as usize, ((d[1] / BIN_PX).round() as i64 + half) as usize);
+            let h = &mut hist[j * side + i];
+            *h += 1;
+            if *h == ninth {
+                full.push((i, j));
+            }
         }
     }
     // The 3 × 3 bins around bin (i, j), as (column, row, pairs).
@@ -189,19 +199,15 @@ pub(crate) fn recurring_shifts(
             .flat_map(move |y| (i.saturating_sub(1)..=(i + 1).min(side - 1)).map(move |x| (x, y, hist[y * side + x])))
     };
     let min_bins = (min_len / BIN_PX).floor() as i64;
-    // A cluster of at least `min_count` pairs puts a ninth of them in one of its 3 × 3 bins.
-    let min_count = (min_fraction * sample.len() as f64).ceil() as u32;
     let mut ranked: Vec<(u32, usize, usize)> = Vec::new();
-    for j in 0..side {
-        for i in 0..side {
-            let (di, dj) = (i as i64 - half, j as i64 - half);
-            if 9 * hist[j * side + i] < min_count.max(1) || di * di + dj * dj <= min_bins * min_bins {
-                continue;
-            }
-            let count: u32 = around(i, j).map(|(_, _, c)| c).sum();
-            if count >= min_count {
-                ranked.push((count, i, j));
-            }
+    for &(i, j) in &full {
+        let (di, dj) = (i as i64 - half, j as i64 - half);
+        if di * di + dj * dj <= min_bins * min_bins {
+            continue;
+        }
+        let count: u32 = around(i, j).map(|(_, _, c)| c).sum();
+        if count >= min_count {
+            ranked.push((count, i, j));
         }
     }
     ranked.sort_by(|a, b| b.0.cmp(&a.0).then((a.1, a.2).cmp(&(b.1, b.2))));
