@@ -269,16 +269,17 @@ pub fn run(root: &Path, seed: u64, map_size: (u32, u32), eyes: u64, timing_eyes:
     let mut notes = String::new();
     for (name, wafer) in &wafers {
         let bar = progress::bar(eyes, "ngc vs waferloc");
-        let pairs: Vec<Pair> = (0..eyes)
+        // Each eye-point rendered once, for the rates and then for the timing passes.
+        let scored: Vec<(Pair, (GrayImage, Vec<f32>))> = (0..eyes)
             .into_par_iter()
-            .map(|i| -> Result<Pair> {
+            .map(|i| -> Result<_> {
                 let e = wafer.eye_point(i);
-                let img = GrayImage::from_u8(e.width, e.height, &e.pixels)?;
+                let (img, g) = (GrayImage::from_u8(e.width, e.height, &e.pixels)?, grey(&e.pixels));
                 let waferloc = score(&e.truth, &localizer.localize(&img)?, size).0;
-                let found = ngc.locate(&grey(&e.pixels)).found().map(|c| (c, 0.0, 1.0));
+                let found = ngc.locate(&g).found().map(|c| (c, 0.0, 1.0));
                 let ngc = score_pose(&e.truth, found, size).0;
                 bar.inc(1);
-                Ok(Pair { truth: e.truth, waferloc, ngc })
+                Ok((Pair { truth: e.truth, waferloc, ngc }, (img, g)))
             })
             .collect::<Result<_>>()?;
         bar.finish_and_clear();
@@ -286,12 +287,7 @@ pub fn run(root: &Path, seed: u64, map_size: (u32, u32), eyes: u64, timing_eyes:
         // NGC's does not (the same transforms for every view): waferloc is timed on all the
         // case's eye-points, so that its median is not that of a small sample of views, and NGC
         // on the first `timing_eyes` of them.
-        let timed: Vec<(GrayImage, Vec<f32>)> = (0..eyes)
-            .map(|i| {
-                let e = wafer.eye_point(i);
-                GrayImage::from_u8(e.width, e.height, &e.pixels).map(|g| (g, grey(&e.pixels)))
-            })
-            .collect::<Result<_, _>>()?;
+        let (pairs, timed): (Vec<Pair>, Vec<(GrayImage, Vec<f32>)>) = scored.into_iter().unzip();
         let ngc_timed = &timed[..(timing_eyes as usize).min(timed.len())];
         let localize_ms = |img: &GrayImage| -> Result<f64> {
             let t = Instant::now();

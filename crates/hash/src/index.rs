@@ -562,12 +562,14 @@ impl HashIndex {
                 if j as usize <= i || !in_bases[j as usize] {
                     return;
                 }
-                // One way round: the way a vote from the eye reads it.
-                let (p1, p2) = match keyed_orders(&features[i], &features[j as usize]) {
-                    [false, true] => (j, i as u32),
-                    _ => (i as u32, j),
+                let (a, b) = (&features[i], &features[j as usize]);
+                let Ok(forward) = config.stored_keys(a, b) else { return };
+                let Some(reverse) = BasisKeys::of(b, a) else { return };
+                // One way round: the way a vote from the eye reads it (`keyed_orders`).
+                let (p1, p2, k) = match forward.keyed_orders(&reverse) {
+                    [false, true] => (j, i as u32, reverse),
+                    _ => (i as u32, j, forward),
                 };
-                let Ok(k) = config.stored_keys(&features[p1 as usize], &features[p2 as usize]) else { return };
                 let group = config.group(k.class, config.length_band(k.frame.length));
                 bases.push((group, grid.key(k.frame.midpoint()), Basis { p1, p2 }));
             });

@@ -85,6 +85,12 @@ impl BasisKeys {
         Some(Self { frame, phi, class })
     }
 
+    /// [`keyed_orders`] of the basis these are the keys of, `reverse` being its keys turned
+    /// round: `[self's way, reverse's way]`.
+    pub fn keyed_orders(&self, reverse: &Self) -> [bool; 2] {
+        [self.class <= reverse.class, reverse.class <= self.class]
+    }
+
     /// The frame and orientation key alone, for what depends on no class (whether the index
     /// stores bases of that key); `None` when the corners coincide.
     pub fn oriented(a: &Corner, b: &Corner) -> Option<(BasisFrame, f64)> {
@@ -117,7 +123,7 @@ impl BasisKeys {
 /// ```
 pub fn keyed_orders(a: &Corner, b: &Corner) -> [bool; 2] {
     match (BasisKeys::of(a, b), BasisKeys::of(b, a)) {
-        (Some(ab), Some(ba)) => [ab.class <= ba.class, ba.class <= ab.class],
+        (Some(ab), Some(ba)) => ab.keyed_orders(&ba),
         _ => [false, false],
     }
 }
